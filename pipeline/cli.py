@@ -1,0 +1,320 @@
+"""``pipeline``: thin click commands over the library. Heavy imports live inside the commands so
+``pipeline --help`` stays instant; every known failure is one line on stderr and a non-zero exit."""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one thread per numeric library in the hot path (2-core machines)
+
+import shlex
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import click
+
+from pipeline.errors import PipelineError
+
+
+class _Group(click.Group):
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except PipelineError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(1)
+        except KeyboardInterrupt as exc:
+            click.echo(f"interrupted{': ' + str(exc) if str(exc) else ''}", err=True)
+            sys.exit(130)
+
+
+def _command_line() -> str:
+    return shlex.join(["pipeline", *sys.argv[1:]])
+
+
+@contextmanager
+def _progress(total: int | None, label: str) -> Iterator[Callable[[int], None]]:
+    """A progress bar on a terminal; silent when stderr is not one (CI, pipes)."""
+    if not sys.stderr.isatty():
+        yield lambda n: None
+        return
+    with click.progressbar(length=total, label=label, file=sys.stderr, show_pos=True) as bar:
+        yield bar.update
+
+
+def _cv_one_thread() -> None:
+    """One OpenCV thread, and no OpenCV log lines: a bad image is reported once, by us, by name."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
+    import cv2
+
+    cv2.setNumThreads(1)
+    logging = getattr(cv2, "utils", None) and getattr(cv2.utils, "logging", None)
+    if logging is not None:
+        logging.setLogLevel(logging.LOG_LEVEL_SILENT)
+
+
+def _warn_recovery(rec: Any) -> None:
+    if rec.recovery:
+        click.echo(f"warning: {rec.recovery}", err=True)
+
+
+@click.group(cls=_Group)
+@click.version_option(package_name="pipeline")
+def main() -> None:
+    """Record-and-replay brain-inspired path integration on timestamped MCAP channels."""
+
+
+# --- ingest -------------------------------------------------------------------------------------
+
+@main.command()
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), help="Recording to write "
+              "[default: recordings/<source name>.mcap].")
+@click.option("--times", type=click.Path(path_type=Path), help="KITTI times.txt or a TUM 't path' list.")
+@click.option("--fps", type=float, help="Frame rate, when the source has no timestamps.")
+@click.option("--gt", type=click.Path(path_type=Path), help="Ground-truth file.")
+@click.option("--gt-format", type=click.Choice(["tum", "kitti"]), help="Format of --gt.")
+@click.option("--topic", help="Image channel of an MCAP source (needed when it has several).")
+@click.option("--every", type=int, default=None, help="Keep every Nth frame (NeuroSLAM's frame step).")
+@click.option("--skip-bad", is_flag=True, help="Leave out unreadable images (listed in the metadata).")
+@click.option("--preset", help="Take --gt-format, --fps and --every defaults from a preset.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+def ingest(source: Path, output: Path | None, times: Path | None, fps: float | None, gt: Path | None,
+           gt_format: str | None, topic: str | None, every: int | None, skip_bad: bool, preset: str | None,
+           force: bool) -> None:
+    """Record an image folder, a video file or an MCAP bag as /camera/image (+ /groundtruth/pose)."""
+    from pipeline import config
+    from pipeline.ingest import IngestOptions
+    from pipeline.ingest import ingest as do_ingest
+
+    _cv_one_thread()
+    defaults: dict[str, Any] = config.load_preset(preset).get("ingest", {}) if preset else {}
+    known = {"gt_format", "fps", "every"}
+    if set(defaults) - known:
+        raise PipelineError(f"preset {preset}: unknown [ingest] keys {', '.join(sorted(set(defaults) - known))}")
+    opts = IngestOptions(times=times, fps=fps if fps is not None else defaults.get("fps"), gt=gt,
+                         gt_format=gt_format or (defaults.get("gt_format") if gt else None), topic=topic,
+                         skip_bad=skip_bad, every=every or int(defaults.get("every", 1)))
+    output = output or Path("recordings") / f"{source.stem or source.name}.mcap"
+    with _progress(None, f"ingest {source.name}") as bar:
+        res = do_ingest(source, output, opts, force=force, command=_command_line(), progress=bar)
+    msg = f"wrote {res.path}: {res.frames} frames {res.width}x{res.height}"
+    if opts.gt:
+        msg += f", {res.gt_frames} ground-truth poses"
+    if res.skipped:
+        msg += f", skipped {len(res.skipped)} unreadable ({', '.join(str(s['name']) for s in res.skipped[:5])})"
+    click.echo(msg)
+
+
+# --- run / replay -------------------------------------------------------------------------------
+
+def _resolve_params(names: list[str], preset: str | None, sets: tuple[str, ...],
+                    base: dict[str, dict[str, Any]] | None = None) -> list[tuple[type, Any]]:
+    from pipeline import config, registry
+
+    classes = [registry.get(n) for n in names]
+    preset_values = config.load_preset(preset) if preset else {}
+    overrides = config.parse_sets(sets, names)
+    staged = []
+    for cls in classes:
+        values: dict[str, Any] = dict((base or {}).get(cls.name, {}))
+        table = preset_values.get(cls.name, {})
+        if not isinstance(table, dict):
+            raise PipelineError(f"preset {preset}: [{cls.name}] must be a table")
+        values.update(table)
+        values.update(overrides.get(cls.name, {}))
+        staged.append((cls, config.build_params(cls.Params, cls.name, values)))
+    return staged
+
+
+def _report(result: Any) -> None:
+    per = ", ".join(f"{k} {v:.3f} ms/frame" for k, v in result.stage_ms.items())
+    fps = result.frames / result.wall_s if result.wall_s > 0 else float("inf")
+    click.echo(f"wrote {result.path}: {result.frames} frames in {result.wall_s:.2f} s ({fps:.0f} frames/s; {per})")
+
+
+@main.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path),
+              help="Recording to write [default: <recording>-<stages>.mcap beside it].")
+@click.option("--stages", "stage_list", default="vo", show_default=True, help="Comma-separated stages.")
+@click.option("--preset", help="Preset name (see `pipeline presets`) or a .toml file.")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a parameter.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+def run(recording: Path, output: Path | None, stage_list: str, preset: str | None, sets: tuple[str, ...],
+        force: bool) -> None:
+    """Run stages over a recording and write a new one naming it as parent."""
+    from pipeline.recording import Recording
+    from pipeline.runner import run_stages
+
+    _cv_one_thread()
+    names = [s.strip() for s in stage_list.split(",") if s.strip()]
+    if not names:
+        raise PipelineError("--stages names no stage")
+    staged = _resolve_params(names, preset, sets)
+    rec = Recording(recording)
+    _warn_recovery(rec)
+    output = output or recording.with_name(f"{recording.stem}-{'-'.join(names)}.mcap")
+    count = max((rec.channels[t].message_count for c, _ in staged for t in (p.topic for p in c.inputs)
+                 if t in rec.channels), default=None)
+    with _progress(count, f"run {','.join(names)}") as bar:
+        result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar)
+    _report(result)
+
+
+@main.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("--stage", "stage_name", required=True, help="The stage to rerun.")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a recorded parameter.")
+@click.option("-o", "--output", type=click.Path(path_type=Path),
+              help="Recording to write [default: <recording>-replay-<stage>.mcap beside it].")
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path | None, force: bool) -> None:
+    """Rerun one stage from its recorded inputs and parameters; print what changed."""
+    from pipeline import config, provenance, registry
+    from pipeline.compare import diff_channel
+    from pipeline.recording import Recording
+    from pipeline.runner import run_stages
+
+    _cv_one_thread()
+    rec = Recording(recording)
+    _warn_recovery(rec)
+    recorded = provenance.stage_records(rec.metadata)
+    if stage_name not in recorded:
+        raise PipelineError(f"{recording} has no recorded stage {stage_name!r} "
+                            f"(recorded: {', '.join(sorted(recorded)) or 'none'}); use `pipeline run` instead")
+    cls = registry.get(stage_name)
+    record = recorded[stage_name]
+    if record.get("version") != str(cls.VERSION):
+        click.echo(f"note: {stage_name} was recorded by version {record.get('version')}; "
+                   f"replaying with version {cls.VERSION}", err=True)
+    overrides = config.parse_sets(sets, [stage_name]).get(stage_name, {})
+    params = config.params_from_json(cls.Params, stage_name, record.get("params", "{}"), overrides)
+    lagged = [p.topic for p in cls.inputs if p.lag]
+    if lagged:
+        click.echo(f"note: {stage_name} reads {', '.join(lagged)} from the previous frame; replay is open "
+                   f"loop (recorded values)", err=True)
+    output = output or recording.with_name(f"{recording.stem}-replay-{stage_name}.mcap")
+    count = max((rec.channels[p.topic].message_count for p in cls.inputs if p.topic in rec.channels),
+                default=None)
+    with _progress(count, f"replay {stage_name}") as bar:
+        result = run_stages(rec, output, [(cls, params)], command=_command_line(), force=force, progress=bar)
+    _report(result)
+    new = Recording(result.path)
+    for port in cls.outputs:
+        if port.topic not in rec.channels:
+            click.echo(f"{port.topic}: new channel ({new.channels[port.topic].message_count} messages)")
+            continue
+        d = diff_channel(rec, new, port.topic)
+        if d.identical_bytes:
+            click.echo(f"{port.topic}: identical ({new.channels[port.topic].message_count} messages)")
+            continue
+        extra = f"; frames only in old {d.only_in_old}, only in new {d.only_in_new}" if (
+            d.only_in_old or d.only_in_new) else ""
+        click.echo(f"{port.topic}: changed{extra}")
+        for f in d.fields:
+            click.echo(f"  {f.field:<28} max |delta| {f.max_abs:.6g}  "
+                       f"({f.frames_differing}/{f.frames_compared} frames)")
+
+
+# --- inspect / export / presets -----------------------------------------------------------------
+
+def _fmt_time(ns: int) -> str:
+    return f"{ns / 1e9:.6f}"
+
+
+@main.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+def inspect(recording: Path) -> None:
+    """Print channels, stages, provenance and attachments of a recording."""
+    import json
+
+    from pipeline import provenance
+    from pipeline.recording import Recording
+
+    rec = Recording(recording)
+    _warn_recovery(rec)
+    size = recording.stat().st_size
+    click.echo(f"{recording}  {size / 1e6:.2f} MB  {'complete' if rec.complete else 'INCOMPLETE (recovered)'}")
+    click.echo(f"sha256 {rec.sha256()}")
+    ranges = rec.time_ranges()
+    click.echo("\nchannels:")
+    width = max((len(t) for t in rec.channels), default=10)
+    for topic, info in sorted(rec.channels.items()):
+        start, end = ranges.get(topic, (0, 0))
+        count = info.message_count
+        span = f"{_fmt_time(start)} .. {_fmt_time(end)} s" if topic in ranges else "no messages"
+        click.echo(f"  {topic:<{width}}  {info.schema_name or '(schemaless)':<26} {count:>7} msgs  {span}")
+    stages = provenance.stage_records(rec.metadata)
+    if stages:
+        click.echo("\nstages:")
+        for name, data in sorted(stages.items()):
+            click.echo(f"  {name} v{data.get('version', '?')}  params sha256 {data.get('params_sha256', '')[:12]}")
+            try:
+                params = json.loads(data.get("params", "{}"))
+            except json.JSONDecodeError:
+                params = {}
+            for k, v in sorted(params.items()):
+                click.echo(f"      {k} = {json.dumps(v)}")
+            for k, v in sorted(data.items()):
+                if k not in ("name", "version", "params", "params_sha256"):
+                    click.echo(f"    {k}: {v}")
+    for title, key in (("run", provenance.RUN), ("run summary", provenance.RUN_SUMMARY),
+                       ("parent", provenance.PARENT), ("source", provenance.SOURCE)):
+        if key in rec.metadata:
+            click.echo(f"\n{title}:")
+            for k, v in rec.metadata[key].items():
+                click.echo(f"  {k}: {v}")
+    others = [k for k in rec.metadata if not k.startswith("pipeline.")]
+    for k in others:
+        click.echo(f"\nmetadata {k}: {rec.metadata[k]}")
+    atts = rec.attachments()
+    if atts:
+        click.echo("\nattachments:")
+        for a in atts:
+            click.echo(f"  {a.name}  {a.media_type}  {len(a.data)} bytes")
+
+
+@main.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("--topic", required=True, help="Channel to export.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), help="File to write [default: stdout].")
+@click.option("--format", "fmt", type=click.Choice(["csv", "tum"]), default="csv", show_default=True,
+              help="tum: 'time x y z qx qy qz qw' for pose channels (evo reads it).")
+@click.option("--arrays", is_flag=True, help="Include array fields (as JSON lists) and byte counts.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+def export(recording: Path, topic: str, output: Path | None, fmt: str, arrays: bool, force: bool) -> None:
+    """Write one channel as CSV (frame, time, flattened fields) or as a TUM trajectory."""
+    from pipeline.export import write_csv, write_tum
+    from pipeline.recording import Recording, check_output
+
+    rec = Recording(recording)
+    _warn_recovery(rec)
+    if output is not None:
+        check_output(output, force)
+    writer = write_tum if fmt == "tum" else write_csv
+    if output is None:
+        count = writer(rec, topic, sys.stdout, arrays=arrays)
+    else:
+        tmp = output.with_name(output.name + ".partial")
+        with open(tmp, "w", newline="") as f:
+            count = writer(rec, topic, f, arrays=arrays)
+        os.replace(tmp, output)
+        click.echo(f"wrote {output}: {count} rows", err=True)
+
+
+@main.command()
+def presets() -> None:
+    """List the presets of configs/."""
+    from pipeline import config
+
+    for name in config.preset_names():
+        click.echo(f"{name:<16} {config.preset_description(name)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,192 @@
+"""The frame loop: recorded channels in, stages in dependency order, a new recording out.
+
+A run copies its parent's channels (byte for byte, so the new recording replays on its own), replaces
+the channels of the stages it runs, and records provenance. Frames are the clock: a frame is processed
+when any stage's recorded (not produced-in-run) required input has a message at that frame.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline import codec, provenance, registry
+from pipeline.config import params_dict
+from pipeline.errors import PipelineError
+from pipeline.recording import RawMessage, Recording, RecordingWriter
+from pipeline.stage import FrameInputs, StageError
+from schemas import StageTiming
+
+ProgressFn = Callable[[int], None]
+
+
+def timing_topic(stage_name: str) -> str:
+    return f"/{stage_name}/timing"
+
+
+@dataclass
+class RunResult:
+    path: Path
+    frames: int
+    wall_s: float
+    stage_ms: dict[str, float] = field(default_factory=dict)
+    replaced: list[str] = field(default_factory=list)
+
+
+def _group_by_frame(messages: Iterator[RawMessage]) -> Iterator[list[RawMessage]]:
+    group: list[RawMessage] = []
+    for m in messages:
+        if group and m.frame != group[0].frame:
+            yield group
+            group = []
+        group.append(m)
+    if group:
+        yield group
+
+
+def _external_inputs(parent: Recording, staged: list[tuple[type, Any]], produced: set[str]
+                     ) -> dict[str, type]:
+    """Recorded topics the stages read, checked for presence and schema; errors list what is missing."""
+    needed: dict[str, type] = {}
+    missing: list[str] = []
+    for cls, _ in staged:
+        for port in cls.inputs:
+            if port.topic in produced:
+                continue
+            info = parent.channels.get(port.topic)
+            if info is None:
+                if not port.optional:
+                    missing.append(f"{port.topic} (for {cls.name})")
+                continue
+            if info.schema_name != port.schema.PROTO_NAME:
+                raise PipelineError(f"{parent.path}: channel {port.topic} has schema {info.schema_name!r}; "
+                                    f"stage {cls.name} reads {port.schema.PROTO_NAME}")
+            needed[port.topic] = port.schema
+    if missing:
+        raise PipelineError(f"{parent.path} lacks input channels: {', '.join(missing)} "
+                            f"(channels: {', '.join(sorted(parent.channels)) or 'none'})")
+    return needed
+
+
+def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, command: str,
+               force: bool = False, progress: ProgressFn | None = None,
+               stage_extra: dict[str, dict[str, str]] | None = None) -> RunResult:
+    """Run ``staged`` (stage class, params) over ``parent`` and write ``out_path``."""
+    ordered = registry.order([cls for cls, _ in staged])
+    params_of = {cls.name: p for cls, p in staged}
+    produced = {p.topic for cls in ordered for p in cls.outputs} | {timing_topic(c.name) for c in ordered}
+    externals = _external_inputs(parent, staged, produced)
+    required = {cls.name: [p.topic for p in cls.inputs if p.topic in externals and not p.optional]
+                for cls in ordered}
+    clock_topics = {t for topics in required.values() for t in topics}
+    if not clock_topics:
+        raise PipelineError(f"stages {', '.join(c.name for c in ordered)} read no recorded channel "
+                            f"of {parent.path}: nothing drives the frames")
+    decoders = {t: parent.decoder(t) for t in externals}
+    instances = {cls.name: cls() for cls in ordered}
+    try:
+        ctxs = {cls.name: instances[cls.name].setup(params_of[cls.name]) for cls in ordered}
+    except (ValueError, OSError) as exc:
+        raise PipelineError(f"stage setup failed: {exc}") from None
+    states = {cls.name: instances[cls.name].init(ctxs[cls.name]) for cls in ordered}
+
+    started = time.perf_counter()
+    with RecordingWriter(out_path, force=force) as out:
+        copied = [info for info in parent.channels.values() if info.topic not in produced]
+        for info in copied:
+            out.add_channel(info.topic, info.schema, message_encoding=info.message_encoding,
+                            metadata=info.metadata)
+        for cls in ordered:
+            for port in cls.outputs:
+                out.add_channel(port.topic, port.schema, metadata={"stage": cls.name})
+            out.add_channel(timing_topic(cls.name), StageTiming, metadata={"stage": cls.name, "timing": "1"})
+        _write_metadata(out, parent, ordered, params_of, command, stage_extra or {})
+
+        copied_topics = {info.topic for info in copied}
+        previous: dict[str, Any] = {}
+        seen: set[int] = set()
+        totals = {cls.name: 0.0 for cls in ordered}
+        frames = 0
+        for group in _group_by_frame(parent.messages()):
+            frame = group[0].frame
+            if frame in seen:
+                raise PipelineError(f"{parent.path}: frame {frame} appears at two separate times; "
+                                    f"frames must be in time order")
+            seen.add(frame)
+            current: dict[str, Any] = {}
+            t_ns = group[0].log_time
+            for m in group:
+                if m.topic in copied_topics:
+                    out.write_raw(m.topic, m.data, m.frame, m.log_time, m.publish_time)
+                if m.topic in externals and m.topic not in current:
+                    try:
+                        current[m.topic] = codec.from_proto(externals[m.topic], decoders[m.topic](m.data))
+                    except codec.CodecError as exc:
+                        raise PipelineError(f"{parent.path}: {m.topic} at frame {frame}: {exc}") from None
+                    if m.topic in clock_topics:
+                        t_ns = m.log_time
+            if not clock_topics & current.keys():
+                continue
+            outputs_now: dict[str, Any] = {}
+            for cls in ordered:
+                name = cls.name
+                for topic in required[name]:
+                    if topic not in current:
+                        raise StageError(f"stage {name}: no message on {topic} at frame {frame}")
+                view: dict[str, Any] = {}
+                for port in cls.inputs:
+                    source = previous if port.lag else {**current, **outputs_now}
+                    if port.topic in source:
+                        view[port.topic] = source[port.topic]
+                t0 = time.perf_counter()
+                states[name], result = instances[name].step(
+                    ctxs[name], states[name], FrameInputs(frame, t_ns, view, name))
+                dt_ms = (time.perf_counter() - t0) * 1e3
+                totals[name] += dt_ms
+                for port in cls.outputs:
+                    if port.topic in result:
+                        out.write(port.topic, result[port.topic], frame, t_ns)
+                outputs_now.update(result)
+                out.write(timing_topic(name), StageTiming(frame, t_ns, name, dt_ms), frame, t_ns)
+            previous = {**current, **outputs_now}
+            frames += 1
+            if progress is not None:
+                progress(1)
+        wall = time.perf_counter() - started
+        stage_ms = {n: (t / frames if frames else 0.0) for n, t in totals.items()}
+        out.add_metadata(provenance.RUN_SUMMARY, {
+            "frames": str(frames), "wall_s": f"{wall:.3f}",
+            "stage_ms_per_frame": json.dumps({k: round(v, 4) for k, v in stage_ms.items()}, sort_keys=True)})
+    return RunResult(Path(out_path), frames, wall, stage_ms, sorted(produced & set(parent.channels)))
+
+
+def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type], params_of: dict[str, Any],
+                    command: str, stage_extra: dict[str, dict[str, str]]) -> None:
+    out.add_metadata(provenance.RUN, provenance.run_record(command))
+    parent_run = parent.metadata.get(provenance.RUN, {})
+    out.add_metadata(provenance.PARENT, {"path": str(parent.path), "sha256": parent.sha256(),
+                                         "command": parent_run.get("command", "")})
+    rerun = {provenance.STAGE_PREFIX + cls.name for cls in ordered}
+    skip = {provenance.RUN, provenance.RUN_SUMMARY, provenance.PARENT} | rerun
+    for name, data in parent.metadata.items():
+        if name not in skip:
+            out.add_metadata(name, data)
+    for cls in ordered:
+        out.add_metadata(provenance.STAGE_PREFIX + cls.name,
+                         provenance.stage_record(cls, params_of[cls.name], stage_extra.get(cls.name)))
+    resolved: dict[str, Any] = {}
+    for att in parent.attachments():
+        if att.name == provenance.CONFIG_ATTACHMENT:
+            try:
+                resolved.update(json.loads(att.data))
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                pass
+        else:
+            out.add_attachment(att.name, att.media_type, att.data)
+    resolved.update({cls.name: params_dict(params_of[cls.name]) for cls in ordered})
+    out.add_attachment(provenance.CONFIG_ATTACHMENT, "application/json",
+                       json.dumps(resolved, sort_keys=True, indent=2).encode())

@@ -1,0 +1,127 @@
+"""Ground-truth files: KITTI pose matrices (one per image) and TUM ``t x y z qx qy qz qw`` lists."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import PipelineError
+from pipeline.sources.timestamps import parse_seconds
+
+GT_FORMATS = ("kitti", "tum")
+
+
+def quaternion_from_matrix(r: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix, choosing the largest pivot for stability, with w >= 0."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = (( m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    sign = -1.0 if w < 0 else 1.0
+    return (sign * x / n, sign * y / n, sign * z / n, sign * w / n)
+
+
+def _rows(path: Path, width: int, what: str) -> list[list[str]]:
+    try:
+        lines = Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PipelineError(f"{path}: cannot read ground truth ({exc})") from None
+    rows = []
+    for number, line in enumerate(lines, start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        parts = text.replace(",", " ").split()
+        if len(parts) != width:
+            raise PipelineError(f"{path}:{number}: a {what} line has {width} numbers, this one has "
+                                f"{len(parts)} (is --gt-format right?)")
+        rows.append(parts)
+    if not rows:
+        raise PipelineError(f"{path}: no poses in the file")
+    return rows
+
+
+def _floats(path: Path, number: int, parts: list[str]) -> list[float]:
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise PipelineError(f"{path}: pose {number} holds a value that is not a number") from None
+    if not all(math.isfinite(v) for v in values):
+        raise PipelineError(f"{path}: pose {number} holds a non-finite value")
+    return values
+
+
+def read_kitti(path: Path) -> np.ndarray:
+    """N x 7 array (x, y, z, qx, qy, qz, qw) from KITTI's 3x4 row-major [R|t] per line."""
+    rows = _rows(path, 12, "KITTI pose")
+    out = np.empty((len(rows), 7))
+    for i, parts in enumerate(rows):
+        m = np.array(_floats(path, i + 1, parts)).reshape(3, 4)
+        out[i, :3] = m[:, 3]
+        out[i, 3:] = quaternion_from_matrix(m[:, :3])
+    return out
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(times in ns, N x 7 poses) from a TUM trajectory, refusing times that do not increase."""
+    rows = _rows(path, 8, "TUM pose")
+    times = np.empty(len(rows), dtype=np.int64)
+    poses = np.empty((len(rows), 7))
+    for i, parts in enumerate(rows):
+        t = parse_seconds(parts[0])
+        if t is None:
+            raise PipelineError(f"{path}: pose {i + 1} has no valid timestamp")
+        times[i] = t
+        poses[i] = _floats(path, i + 1, parts[1:])
+        q = poses[i, 3:]
+        n = float(np.linalg.norm(q))
+        if n < 1e-9:
+            raise PipelineError(f"{path}: pose {i + 1} has a zero quaternion")
+        poses[i, 3:] = q / n
+    bad = np.flatnonzero(np.diff(times) <= 0)
+    if bad.size:
+        raise PipelineError(f"{path}: timestamps do not increase at pose {int(bad[0]) + 2}")
+    return times, poses
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
+    dot = float(np.dot(q0, q1))
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + u * (q1 - q0)
+    else:
+        theta = math.acos(dot)
+        q = (math.sin((1 - u) * theta) * q0 + math.sin(u * theta) * q1) / math.sin(theta)
+    return q / np.linalg.norm(q)
+
+
+def interpolate(times: np.ndarray, poses: np.ndarray, at_ns: int, max_gap_ns: int) -> np.ndarray | None:
+    """Pose at ``at_ns``: linear position, slerp orientation; None outside the data or across a gap."""
+    j = int(np.searchsorted(times, at_ns))
+    if j < len(times) and times[j] == at_ns:
+        return poses[j].copy()
+    if j == 0 or j == len(times):
+        return None
+    t0, t1 = int(times[j - 1]), int(times[j])
+    if t1 - t0 > max_gap_ns:
+        return None
+    u = (at_ns - t0) / (t1 - t0)
+    out = np.empty(7)
+    out[:3] = poses[j - 1, :3] + u * (poses[j, :3] - poses[j - 1, :3])
+    out[3:] = _slerp(poses[j - 1, 3:], poses[j, 3:], u)
+    return out

@@ -1,0 +1,8 @@
+"""Domain stages. ``BUILTIN`` is what ``pipeline.registry`` offers by name; each stage's maths is
+free of files, click and rerun (stage modules only turn messages into arrays and back)."""
+
+from stages.vo import VoStage
+
+BUILTIN: tuple[type, ...] = (VoStage,)
+
+__all__ = ["BUILTIN", "VoStage"]

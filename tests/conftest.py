@@ -1,0 +1,59 @@
+"""Shared fixtures: the real datasets in ../shared (skipped with a reason where absent) and small
+recordings built once per session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+KITTI = SHARED / "data" / "kitti07_f160"
+TUM = SHARED / "data" / "tum_fr1_rpy"
+REFERENCE = SHARED / "reference" / "openneuroslam_kitti07"
+
+
+def need(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"{path} is absent (the shared datasets sit beside the repo as ../shared)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def kitti_dir() -> Path:
+    return need(KITTI)
+
+
+@pytest.fixture(scope="session")
+def tum_dir() -> Path:
+    return need(TUM)
+
+
+@pytest.fixture(scope="session")
+def reference_dir() -> Path:
+    return need(REFERENCE)
+
+
+@pytest.fixture(scope="session")
+def kitti_rec(kitti_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """kitti07_f160 at 480x270 with times.txt and poses.txt, as a user would ingest it."""
+    from pipeline.ingest import IngestOptions, ingest
+
+    out = tmp_path_factory.mktemp("kitti") / "kitti.mcap"
+    ingest(kitti_dir / "image_0_480x270", out, IngestOptions(
+        times=kitti_dir / "times.txt", gt=kitti_dir / "poses.txt", gt_format="kitti"), command="test")
+    return out
+
+
+@pytest.fixture(scope="session")
+def kitti_run(kitti_rec: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from pipeline import config
+    from pipeline.recording import Recording
+    from pipeline.runner import run_stages
+    from stages.vo import VoStage
+
+    out = tmp_path_factory.mktemp("kitti_run") / "run.mcap"
+    params = config.build_params(VoStage.Params, "vo", {})
+    run_stages(Recording(kitti_rec), out, [(VoStage, params)], command="test")
+    return out

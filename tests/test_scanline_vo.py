@@ -1,0 +1,554 @@
+"""Tests of the MATLAB-compatible resize and the NeuroSLAM scanline VO (reference/neuroslam.md (a))."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stages.imresize import imresize, resize_matrix
+from stages.scanline_vo import (
+    ScanlineVoParams,
+    ScanlineVoResult,
+    build_kernels,
+    column_profile,
+    compare_segments,
+    init_state,
+    row_profile,
+    step,
+    vo_mode,
+)
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+IMAGE_DIR = SHARED / "data" / "kitti07_f160" / "image_0_480x270"
+REFERENCE_CSV = SHARED / "reference" / "openneuroslam_kitti07" / "odometry.csv"
+
+QUT_KEY_POINTS = (3750, 4700, 8193, 9210)
+
+# The reference translation is the port's float32 arithmetic (it stores the resized image, the
+# profiles and the scores as float32). The default precision="float32" follows it (issue bound:
+# 1e-6 relative); with precision="float64" (MATLAB) its one accepted value (frame 2, held for every
+# later frame) is 2.56e-6 relative from the reference, which 3e-6 bounds.
+TRANS_RTOL = 1e-6
+TRANS_RTOL_F64 = 3e-6
+
+
+# ------------------------------------------------------------------------------------------
+# (a) resize
+# ------------------------------------------------------------------------------------------
+
+
+def _slow_cubic(x: float) -> float:
+    ax = abs(x)
+    if ax <= 1.0:
+        return 1.5 * ax**3 - 2.5 * ax**2 + 1.0
+    if ax <= 2.0:
+        return -0.5 * ax**3 + 2.5 * ax**2 - 4.0 * ax + 2.0
+    return 0.0
+
+
+def _slow_resize_axis(x: np.ndarray, n_out: int, axis: int) -> np.ndarray:
+    """The spec's steps 1-4 literally, tap by tap, 1-based positions, along one axis."""
+    x = np.moveaxis(x, axis, 0)
+    n_in = x.shape[0]
+    r = n_out / n_in
+    width = 4.0 / r if r < 1.0 else 4.0
+    n_taps = math.ceil(width) + 2
+    out = np.zeros((n_out,) + x.shape[1:])
+    for j in range(1, n_out + 1):
+        u = j / r + 0.5 * (1.0 - 1.0 / r)
+        left = math.floor(u - width / 2.0)
+        taps = [left + t for t in range(n_taps)]
+        if r < 1.0:
+            w = [r * _slow_cubic(r * (u - q)) for q in taps]
+        else:
+            w = [_slow_cubic(u - q) for q in taps]
+        total = sum(w)
+        for q, wq in zip(taps, w):
+            # Symmetric padding, edge repeated: 0 -> 1, -1 -> 2, n+1 -> n (1-based).
+            m = (q - 1) % (2 * n_in)
+            src = m if m < n_in else 2 * n_in - 1 - m
+            out[j - 1] += (wq / total) * x[src]
+    return np.moveaxis(out, 0, axis)
+
+
+def _slow_imresize(img: np.ndarray, out_shape: tuple[int, int]) -> np.ndarray:
+    x = img.astype(np.float64)
+    scales = [out_shape[0] / img.shape[0], out_shape[1] / img.shape[1]]
+    order = [0, 1] if scales[0] <= scales[1] else [1, 0]
+    for axis in order:
+        x = _slow_resize_axis(x, out_shape[axis], axis)
+    return x
+
+
+@pytest.mark.parametrize(
+    "n_in,n_out", [(270, 130), (480, 240), (270, 27), (480, 48), (7, 3), (4, 8), (5, 13), (1, 3)]
+)
+def test_resize_matrix_rows_sum_to_one(n_in: int, n_out: int) -> None:
+    m = resize_matrix(n_in, n_out)
+    assert m.shape == (n_out, n_in)
+    assert m.dtype == np.float64
+    np.testing.assert_allclose(m.sum(axis=1), 1.0, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 130, 480])
+def test_resize_matrix_identity(n: int) -> None:
+    np.testing.assert_array_equal(resize_matrix(n, n), np.eye(n))
+
+
+def test_resize_matrix_known_upsampling_weights() -> None:
+    # 2x upsampling with the a = -0.5 cubic: interior taps at distances 0.25 and 0.75 give
+    # (-0.0234375, 0.2265625, 0.8671875, -0.0703125), mirrored rows at the edges fold together.
+    m = resize_matrix(4, 8)
+    np.testing.assert_allclose(m[3], [-0.0703125, 0.8671875, 0.2265625, -0.0234375], atol=1e-15)
+    np.testing.assert_allclose(m[0], [1.09375, -0.09375, 0.0, 0.0], atol=1e-15)
+
+
+def test_resize_matrix_downscale_taps() -> None:
+    # Spec step 6: 270 -> 130 uses P = 11 taps, 480 -> 240 uses 10 (before dropping zeros).
+    assert (resize_matrix(270, 130) != 0).sum(axis=1).max() <= 11
+    assert (resize_matrix(480, 240) != 0).sum(axis=1).max() <= 10
+
+
+@pytest.mark.parametrize(
+    "shape,out_shape",
+    [
+        ((17, 23), (7, 11)),
+        ((12, 9), (25, 4)),
+        ((30, 20), (30, 9)),
+        ((54, 96), (26, 48)),
+        ((27, 48), (27, 48)),
+    ],
+)
+def test_imresize_matches_literal_tap_loop(shape: tuple[int, int], out_shape: tuple[int, int]) -> None:
+    rng = np.random.default_rng(7)
+    img = rng.random(shape)
+    fast = imresize(img, out_shape)
+    slow = _slow_imresize(img, out_shape)
+    assert fast.shape == out_shape
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-13)
+
+
+def test_imresize_full_frame_matches_literal_tap_loop() -> None:
+    rng = np.random.default_rng(8)
+    img = rng.integers(0, 256, size=(270, 480)).astype(np.float64) / 255.0
+    np.testing.assert_allclose(imresize(img, (130, 240)), _slow_imresize(img, (130, 240)), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(imresize(img, (27, 48)), _slow_imresize(img, (27, 48)), rtol=0, atol=1e-13)
+
+
+def test_imresize_rejects_bad_input() -> None:
+    with pytest.raises(ValueError):
+        imresize(np.zeros((3, 4, 2)), (2, 2))
+    with pytest.raises(ValueError):
+        resize_matrix(0, 3)
+
+
+# ------------------------------------------------------------------------------------------
+# (b) compare_segments
+# ------------------------------------------------------------------------------------------
+
+
+def _naive_compare(cur: np.ndarray, prev: np.ndarray, max_shift: int, tie_break: str) -> tuple[int, float]:
+    """Spec (a) compare_segments as a sequential loop: start at 1e6 / offset 0, positive offsets
+    then negative ones, each score summed left to right over the L-k overlapping samples."""
+    length = len(cur)
+    best, best_off = 1e6, 0
+
+    def better(score: float) -> bool:
+        return score < best if tie_break == "first" else score <= best
+
+    for k in range(max_shift + 1):
+        acc = 0.0
+        for a, b in zip(cur[k:].tolist(), prev[: length - k].tolist()):
+            acc += abs(a - b)
+        score = acc / (length - k)
+        if better(score):
+            best, best_off = score, k
+    for k in range(1, max_shift + 1):
+        acc = 0.0
+        for a, b in zip(cur[: length - k].tolist(), prev[k:].tolist()):
+            acc += abs(a - b)
+        score = acc / (length - k)
+        if better(score):
+            best, best_off = score, -k
+    return best_off, best
+
+
+@pytest.mark.parametrize("tie_break", ["first", "last"])
+@pytest.mark.parametrize("length,max_shift", [(240, 30), (130, 30), (48, 5), (10, 9), (1, 0), (300, 100)])
+def test_compare_segments_equals_sequential_loop(tie_break: str, length: int, max_shift: int) -> None:
+    rng = np.random.default_rng(length * 1000 + max_shift)
+    for _ in range(20):
+        cur = rng.random(length) * 2.0
+        prev = rng.random(length) * 2.0
+        off, score = compare_segments(cur, prev, max_shift, tie_break)
+        ref_off, ref_score = _naive_compare(cur, prev, max_shift, tie_break)
+        assert off == ref_off
+        assert score == ref_score  # bit-exact, not approximately
+
+
+def _naive_compare_f32(cur: np.ndarray, prev: np.ndarray, max_shift: int, tie_break: str) -> tuple[int, float]:
+    """The same loop in single precision, as the Python port runs it on its float32 profiles."""
+    f = np.float32
+    length = len(cur)
+    best, best_off = 1e6, 0
+    candidates = [(k, cur[k:], prev[: length - k]) for k in range(max_shift + 1)]
+    candidates += [(-k, cur[: length - k], prev[k:]) for k in range(1, max_shift + 1)]
+    for off, a, b in candidates:
+        acc = f(0.0)
+        for d in np.abs(a - b):
+            acc = f(acc + d)
+        score = float(f(acc / f(len(a))))
+        if score < best or (tie_break == "last" and score <= best):
+            best, best_off = score, off
+    return best_off, best
+
+
+@pytest.mark.parametrize("tie_break", ["first", "last"])
+@pytest.mark.parametrize("length,max_shift", [(240, 30), (130, 30), (48, 5)])
+def test_compare_segments_float32_equals_single_precision_loop(tie_break: str, length: int, max_shift: int) -> None:
+    rng = np.random.default_rng(length + max_shift)
+    for _ in range(20):
+        base = 1.0 + 0.05 * rng.standard_normal(length + 2)  # profiles near 1, like normalised ones
+        cur = base[2:].astype(np.float32)
+        prev = base[:-2].astype(np.float32)
+        assert compare_segments(cur, prev, max_shift, tie_break) == _naive_compare_f32(cur, prev, max_shift, tie_break)
+
+
+@pytest.mark.parametrize("tie_break", ["first", "last"])
+def test_compare_segments_equals_loop_on_shifted_profiles(tie_break: str) -> None:
+    rng = np.random.default_rng(3)
+    base = np.cumsum(rng.normal(size=400))
+    for shift in (-13, -1, 0, 4, 29):
+        prev = base[100:340] / base[100:340].mean()
+        cur = base[100 - shift : 340 - shift] / base[100 - shift : 340 - shift].mean()
+        got = compare_segments(cur, prev, 30, tie_break)
+        assert got == _naive_compare(cur, prev, 30, tie_break)
+        assert got[0] == shift
+
+
+def test_compare_segments_constructed_ties() -> None:
+    # A period-4 profile moved up by one sample: shifts 1, 5, 9 and -3, -7 all score exactly 0.
+    period = np.array([0.5, 1.0, 2.0, 0.5])
+    prev = np.tile(period, 10)
+    cur = np.roll(prev, 1)
+    assert _naive_compare(cur, prev, 10, "first") == (1, 0.0)
+    assert _naive_compare(cur, prev, 10, "last") == (-7, 0.0)
+    assert compare_segments(cur, prev, 10, "first") == (1, 0.0)
+    assert compare_segments(cur, prev, 10, "last") == (-7, 0.0)
+    # Identical periodic profiles: 0 ties with +-4 and +-8.
+    assert compare_segments(prev, prev, 10, "first") == (0, 0.0)
+    assert compare_segments(prev, prev, 10, "last") == (-8, 0.0)
+
+
+def test_compare_segments_nan_and_huge_scores_follow_the_loop() -> None:
+    rng = np.random.default_rng(4)
+    cur = rng.random(50)
+    prev = rng.random(50)
+    cur[45] = np.nan  # poisons the shifts whose overlap includes sample 45
+    for tie in ("first", "last"):
+        assert compare_segments(cur, prev, 8, tie) == _naive_compare(cur, prev, 8, tie)
+    # Every score above the 1e6 start: nothing wins, offset 0 and score 1e6 come back.
+    assert compare_segments(np.full(20, 3e6), np.zeros(20), 3, "first") == (0, 1e6)
+    all_nan = np.full(20, np.nan)
+    assert compare_segments(all_nan, np.zeros(20), 3, "last") == (0, 1e6)
+
+
+def test_compare_segments_validates() -> None:
+    with pytest.raises(ValueError, match="tie_break"):
+        compare_segments(np.zeros(5), np.zeros(5), 2, "middle")
+    with pytest.raises(ValueError, match="max_shift"):
+        compare_segments(np.zeros(5), np.zeros(5), 5)
+    with pytest.raises(ValueError):
+        compare_segments(np.zeros(5), np.zeros(6), 2)
+
+
+# ------------------------------------------------------------------------------------------
+# Fast profile path == full resize
+# ------------------------------------------------------------------------------------------
+
+
+def _full_profiles(
+    img8: np.ndarray, params: ScanlineVoParams, yaw_offset: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Profiles computed the slow way: full resized images, then sums (spec (a))."""
+    x = img8.astype(np.float64) / 255.0
+    yr, yc = params.yaw_rows, params.yaw_cols
+    hr, hc = params.height_rows, params.height_cols
+    yaw_img = imresize(x[yr[0] : yr[1], yc[0] : yc[1]], params.yaw_resize)
+    col = yaw_img.sum(axis=0)
+    h_img = imresize(x[hr[0] : hr[1], hc[0] : hc[1]], params.height_resize)
+    h_img = h_img[:, yaw_offset:] if yaw_offset >= 0 else h_img[:, :yaw_offset]
+    row = h_img.sum(axis=1)
+    return col / col.mean(), row / row.mean()
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        ScanlineVoParams(),
+        ScanlineVoParams(
+            yaw_rows=(31, 90),
+            yaw_cols=(16, 145),
+            yaw_resize=(60, 130),
+            height_rows=(11, 110),
+            height_cols=(11, 150),
+            height_resize=(100, 140),
+            shift_match_hori=26,
+            shift_match_vert=20,
+        ),
+    ],
+)
+def test_fast_profiles_equal_full_resize(params: ScanlineVoParams) -> None:
+    rng = np.random.default_rng(11)
+    img = rng.integers(0, 256, size=(270, 480), dtype=np.uint8)
+    kernels = build_kernels(params, img.shape)
+    yaw_x = img[params.yaw_rows[0] : params.yaw_rows[1], params.yaw_cols[0] : params.yaw_cols[1]].astype(
+        np.float64
+    )
+    h_x = img[
+        params.height_rows[0] : params.height_rows[1], params.height_cols[0] : params.height_cols[1]
+    ].astype(np.float64)
+    s = params.shift_match_hori
+    for k in (-s, -7, -1, 0, 1, 5, s):
+        col_full, row_full = _full_profiles(img, params, k)
+        col = column_profile(kernels, yaw_x) / 255.0
+        row = row_profile(kernels, h_x, k) / 255.0
+        np.testing.assert_allclose(col / col.mean(), col_full, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(row / row.mean(), row_full, rtol=0, atol=1e-12)
+
+
+def test_step_profiles_equal_full_resize() -> None:
+    rng = np.random.default_rng(12)
+    params = ScanlineVoParams(precision="float64")
+    kernels = build_kernels(params, (270, 480))
+    state = init_state(kernels)
+    for i in range(3):
+        img = rng.integers(0, 256, size=(270, 480), dtype=np.uint8)
+        state, res = step(kernels, state, img, i)
+        col_full, row_full = _full_profiles(img, params, res.yaw_offset)
+        np.testing.assert_allclose(state.prev_col_profile, col_full, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(state.prev_row_profile, row_full, rtol=0, atol=1e-12)
+        # A float image already in [0, 1] gives the same profiles up to rounding.
+        state_f, res_f = step(kernels, init_state(kernels), img.astype(np.float64) / 255.0, i)
+        state_u, res_u = step(kernels, init_state(kernels), img, i)
+        np.testing.assert_allclose(state_f.prev_col_profile, state_u.prev_col_profile, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(state_f.prev_row_profile, state_u.prev_row_profile, rtol=0, atol=1e-12)
+        assert res_f.yaw_offset == res_u.yaw_offset
+
+
+# ------------------------------------------------------------------------------------------
+# (c) faithful VO on KITTI 07, against the NeuroSLAM port's odometry.csv
+# ------------------------------------------------------------------------------------------
+
+
+def _load_reference() -> list[dict[str, str]]:
+    if not IMAGE_DIR.is_dir() or not REFERENCE_CSV.is_file():
+        pytest.skip(f"shared data not found beside the repo: need {IMAGE_DIR} and {REFERENCE_CSV}")
+    with REFERENCE_CSV.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _kitti_images() -> list[np.ndarray]:
+    cv2 = pytest.importorskip("cv2")
+    paths = sorted(IMAGE_DIR.glob("*.png"))
+    images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
+    assert all(img is not None for img in images)
+    return images
+
+
+@pytest.mark.parametrize("precision,trans_rtol", [("float32", TRANS_RTOL), ("float64", TRANS_RTOL_F64)])
+def test_faithful_vo_on_kitti07(precision: str, trans_rtol: float) -> None:
+    ref = _load_reference()
+    images = _kitti_images()
+    assert len(images) == len(ref) == 160
+
+    params = ScanlineVoParams(precision=precision)
+    assert precision == "float64" or params == ScanlineVoParams()  # the default is the port's
+    kernels = build_kernels(params, images[0].shape)
+    state = init_state(kernels)
+    results: list[ScanlineVoResult] = []
+    for i, img in enumerate(images):
+        assert int(ref[i]["image_index"]) == i
+        state, res = step(kernels, state, img, i)
+        results.append(res)
+
+    ref_yaw = np.array([float(r["yaw_rot_v_rad"]) for r in ref])
+    ref_trans = np.array([float(r["trans_v"]) for r in ref])
+    ref_height = np.array([float(r["height_v"]) for r in ref])
+    yaw = np.array([r.yaw_rot_v_rad for r in results])
+    trans = np.array([r.trans_v for r in results])
+    height = np.array([r.height_v for r in results])
+
+    assert all(int(r["vo_mode"]) == 0 for r in ref)
+    assert all(r.mode == 0 for r in results)
+
+    yaw_equal = np.abs(yaw - ref_yaw) <= 1e-9
+    assert yaw_equal.mean() >= 0.98, f"yaw differs on frames {np.flatnonzero(~yaw_equal).tolist()}"
+
+    trans_rel = np.abs(trans - ref_trans) / np.abs(ref_trans)
+    assert (trans_rel <= trans_rtol).mean() >= 0.98, f"max relative translation error {trans_rel.max():.3g}"
+    # Accepted/held pattern: the same frames change value as in the reference.
+    assert np.array_equal(np.diff(trans) != 0, np.diff(ref_trans) != 0)
+
+    assert np.all(height == 0.0) and np.all(ref_height == 0.0)
+
+    cum_err_deg = np.degrees(np.abs(np.cumsum(yaw) - np.cumsum(ref_yaw)))
+    assert cum_err_deg.max() <= 1.0, f"integrated yaw off by {cum_err_deg.max():.3f} deg"
+
+    # First frame: matched against zero profiles, score ~1 so transV ~30 is rejected (spec).
+    assert not results[0].trans_accepted and results[0].trans_v == 0.025
+
+
+def test_reference_translation_is_float32_rounding() -> None:
+    """The port keeps the resized image, profiles and scores in float32. Doing the same maths in
+    float32 reproduces the reference's accepted translation (frame 2), which the float64 result
+    misses by 2.6e-6 relative; the default precision="float32" step does the same."""
+    ref = _load_reference()
+    images = _kitti_images()[1:3]
+
+    def f32_profile(img8: np.ndarray) -> np.ndarray:
+        small = imresize((img8 / 255.0).astype(np.float32), (130, 240)).astype(np.float32)
+        sums = small.astype(np.float64).sum(axis=0).astype(np.float32)
+        return sums / np.float32(sums.mean(dtype=np.float32))
+
+    prev, cur = (f32_profile(im) for im in images)
+    diff = np.abs(cur[1:] - prev[:-1])  # the winning shift, +1, as in the reference
+    score32 = np.float32(0.0)
+    for v in diff:
+        score32 = np.float32(score32 + v)
+    trans32 = float(np.float32(score32 / np.float32(239)) * np.float32(30))
+    ref_trans = float(ref[2]["trans_v"])
+    assert abs(trans32 - ref_trans) / ref_trans < 2e-7
+
+    kernels = build_kernels(ScanlineVoParams(), (270, 480))
+    state = init_state(kernels)
+    for i, img in enumerate(_kitti_images()[:3]):
+        state, res = step(kernels, state, img, i)
+    assert res.trans_accepted and res.yaw_offset == 1
+    assert abs(res.trans_v - ref_trans) / ref_trans < 2e-7
+
+
+# ------------------------------------------------------------------------------------------
+# (d) modes
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "index,mode",
+    [
+        (0, 0),
+        (3749, 0),
+        (3750, 1),
+        (4699, 1),
+        (4700, 0),
+        (8192, 0),
+        (8193, 2),
+        (9209, 2),
+        (9210, 0),
+        (20000, 0),
+    ],
+)
+def test_vo_mode_qut_schedule(index: int, mode: int) -> None:
+    assert vo_mode(QUT_KEY_POINTS, index) == mode
+
+
+def test_vo_mode_empty_and_two_entry_schedules() -> None:
+    assert vo_mode((), 5000) == 0
+    # MATLAB's 2-entry variant: climb inside the window, flat (not descend) after it.
+    assert [vo_mode((10, 20), i) for i in (9, 10, 19, 20, 1000)] == [0, 1, 1, 0, 0]
+
+
+def _vertical_pair(shift_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two frames of one smooth scene, the second with the content moved down by shift_rows."""
+    rng = np.random.default_rng(21)
+    rows = 270 + abs(shift_rows)
+    r = np.arange(rows)[:, None]
+    c = np.arange(480)[None, :]
+    scene = 120 + 45 * np.sin(2 * np.pi * r / 47.0) + 25 * np.sin(2 * np.pi * r / 13.0 + 1.0)
+    scene = scene + 15 * np.sin(2 * np.pi * c / 61.0) + rng.normal(0, 2, size=(rows, 480))
+    scene = np.clip(np.rint(scene), 0, 255).astype(np.uint8)
+    s = abs(shift_rows)
+    top, bottom = scene[s:], scene[: rows - s]  # bottom[r] = top[r - s]: content moved down
+    return (top, bottom) if shift_rows >= 0 else (bottom, top)
+
+
+def _run_pair(params: ScanlineVoParams, pair: tuple[np.ndarray, np.ndarray], index: int) -> ScanlineVoResult:
+    kernels = build_kernels(params, (270, 480))
+    state = init_state(kernels)
+    state, _ = step(kernels, state, pair[0], index)
+    _, res = step(kernels, state, pair[1], index + 1)
+    return res
+
+
+def test_mode1_climb_gives_positive_height_and_mode0_gives_zero() -> None:
+    pair = _vertical_pair(27)  # 27 input rows = 13 resized rows at 130/270
+    climb = _run_pair(ScanlineVoParams(key_points=QUT_KEY_POINTS), pair, 4000)
+    assert climb.mode == 1
+    assert climb.height_offset > 0 and climb.height_score > 0
+    assert climb.height_accepted
+    assert climb.height_v == pytest.approx(5.0 * climb.height_score)
+    assert 0.0 < climb.height_v <= 0.4
+    assert climb.yaw_offset == 0
+
+    flat = _run_pair(ScanlineVoParams(), pair, 4000)
+    assert flat.mode == 0
+    assert flat.height_offset == climb.height_offset
+    assert flat.height_v == 0.0
+
+    # Mode 2 only takes downward shifts: this upward-moving pair gives 0 ...
+    descend_wrong_way = _run_pair(ScanlineVoParams(key_points=QUT_KEY_POINTS), pair, 8500)
+    assert descend_wrong_way.mode == 2 and descend_wrong_way.height_v == 0.0
+    # ... and the opposite shift gives a negative height change with a negative signed score.
+    descend = _run_pair(ScanlineVoParams(key_points=QUT_KEY_POINTS), _vertical_pair(-27), 8500)
+    assert descend.height_offset < 0 and descend.height_score < 0
+    assert -0.4 <= descend.height_v < 0.0
+
+
+def test_two_entry_schedule_forces_translation_output() -> None:
+    pair = _vertical_pair(27)
+    res = _run_pair(ScanlineVoParams(key_points=(10, 20)), pair, 3)
+    assert res.mode == 0 and res.trans_v == 2.0
+
+
+# ------------------------------------------------------------------------------------------
+# Parameters and kernels
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [
+        ({"key_points": (1, 2, 3)}, "key_points"),
+        ({"key_points": (5, 4)}, "key_points"),
+        ({"tie_break": "middle"}, "tie_break"),
+        ({"fov_deg": 0.0}, "fov_deg"),
+        ({"max_trans_v": float("nan")}, "max_trans_v"),
+        ({"shift_match_hori": 240}, "shift_match_hori"),
+        ({"shift_match_vert": -1}, "shift_match_vert"),
+        ({"yaw_rows": (10, 5)}, "yaw_rows"),
+        ({"height_resize": (0, 240)}, "height_resize"),
+    ],
+)
+def test_params_validation_names_the_field(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        ScanlineVoParams(**kwargs)
+
+
+def test_build_kernels_rejects_small_images() -> None:
+    with pytest.raises(ValueError, match="yaw_rows"):
+        build_kernels(ScanlineVoParams(), (200, 480))
+    with pytest.raises(ValueError, match="yaw_cols"):
+        build_kernels(ScanlineVoParams(), (270, 400))
+
+
+def test_step_rejects_wrong_images() -> None:
+    kernels = build_kernels(ScanlineVoParams(), (270, 480))
+    state = init_state(kernels)
+    with pytest.raises(ValueError):
+        step(kernels, state, np.zeros((270, 479), np.uint8), 0)
+    with pytest.raises(TypeError):
+        step(kernels, state, np.zeros((270, 480), np.int32), 0)
