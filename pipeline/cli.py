@@ -307,6 +307,93 @@ def export(recording: Path, topic: str, output: Path | None, fmt: str, arrays: b
         click.echo(f"wrote {output}: {count} rows", err=True)
 
 
+# --- learned cells ----------------------------------------------------------------------------
+
+_NETWORK = click.Choice(["hdcn", "gcn"])
+
+
+@main.command()
+@click.argument("network", type=_NETWORK)
+@click.option("--epochs", type=int, default=200, show_default=True)
+@click.option("--sequences", type=int, default=12, show_default=True, help="Training sequences per epoch.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--lr", type=float, default=3e-3, show_default=True, help="Adam learning rate.")
+@click.option("--fidelity-sequences", type=int, default=20, show_default=True,
+              help="Fresh test sequences scored for the training record.")
+@click.option("--pool", type=int, default=0, show_default=True,
+              help="gcn: label this many teacher sequences once and sample epochs from them (0: fresh).")
+@click.option("-o", "--output", type=click.Path(path_type=Path),
+              help="Weights file [default: models/NETWORK.npz in the package].")
+@click.option("--force", is_flag=True, help="Overwrite existing weights and record.")
+def train(network: str, epochs: int, sequences: int, seed: int, lr: float, fidelity_sequences: int,
+          pool: int, output: Path | None, force: bool) -> None:
+    """Generate teacher data and train HDCN or GCN (needs the train extra)."""
+    from models import shipped
+    from pipeline.train_cells import TrainRecipe, record_path, train_network
+
+    if epochs < 1 or sequences < 1:
+        raise PipelineError("--epochs and --sequences must be at least 1")
+    out = output or shipped(network)
+    recipe = TrainRecipe(network, epochs=epochs, sequences=sequences, lr=lr, seed=seed,
+                         fidelity_sequences=fidelity_sequences, pool=pool)
+    with _progress(epochs, f"train {network}") as bar:
+        record = train_network(recipe, out, force=force, command=_command_line(), progress=bar)
+    click.echo(f"wrote {out} (sha256 {record['weights_sha256'][:12]}) and {record_path(out)} "
+               f"in {record['wall_s']:.0f} s; final validation loss {record['val_loss'][-1]:.3g}")
+    _print_fidelity(network, record["fidelity"])
+
+
+def _print_fidelity(network: str, fid: dict[str, Any]) -> None:
+    rows = [("", fid)] if network == "hdcn" else [(f"{axis}: ", fid[axis]) for axis in "xyz"]
+    for label, f in rows:
+        click.echo(f"{network} {label}mean {f['mean_abs_deg']:.3f} deg, p99 {f['p99_abs_deg']:.3f} deg, "
+                   f"max {f['max_abs_deg']:.3f} deg over {f['sequences']} sequences, {f['steps']} steps")
+
+
+@main.command()
+@click.argument("network", type=_NETWORK)
+@click.option("--weights", type=click.Path(path_type=Path), help="Weights file [default: shipped].")
+@click.option("--sequences", type=int, default=20, show_default=True)
+@click.option("--length", type=int, help="Steps per sequence [default: random in 3750-5000].")
+@click.option("--seed", type=int, default=1, show_default=True)
+@click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write the figures as JSON.")
+def fidelity(network: str, weights: Path | None, sequences: int, length: int | None, seed: int,
+             json_path: Path | None) -> None:
+    """How closely a network replicates its teacher CANN on fresh random sequences."""
+    import json
+
+    from pipeline.train_cells import fidelity as measure
+    from stages.learned_cells import load_net
+
+    size = (37, 2) if network == "hdcn" else (111, 6)
+    net, _sha = load_net(network, str(weights or ""), *size)
+    fid = measure(network, net, seed, sequences, length)
+    _print_fidelity(network, fid)
+    if json_path is not None:
+        json_path.write_text(json.dumps(fid, indent=2) + "\n")
+
+
+@main.command("export-onnx")
+@click.argument("network", type=_NETWORK)
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True)
+@click.option("--weights", type=click.Path(path_type=Path), help="Weights file [default: shipped].")
+@click.option("--force", is_flag=True)
+def export_onnx(network: str, output: Path, weights: Path | None, force: bool) -> None:
+    """Write a single-step ONNX model (x, state in -> y, state out) for edge runtimes."""
+    from pipeline.recording import check_output
+    from stages.learned_cells import load_net
+
+    check_output(output, force)
+    size = (37, 2) if network == "hdcn" else (111, 6)
+    net, _sha = load_net(network, str(weights or ""), *size)
+    try:
+        from pipeline import training
+    except ImportError as exc:
+        raise PipelineError(f"export-onnx needs the train extra: pip install -e '.[train]' ({exc})") from None
+    training.export_onnx(net.weights, output)
+    click.echo(f"wrote {output}")
+
+
 @main.command()
 def presets() -> None:
     """List the presets of configs/."""

@@ -93,6 +93,12 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
     except (ValueError, OSError) as exc:
         raise PipelineError(f"stage setup failed: {exc}") from None
     states = {cls.name: instances[cls.name].init(ctxs[cls.name]) for cls in ordered}
+    extra = {name: dict(stage_extra.get(name, {})) for name in ctxs} if stage_extra else {n: {} for n in ctxs}
+    for cls in ordered:
+        # Optional hook: what a stage's setup resolved (backend, model sha256) goes into its record.
+        hook = getattr(instances[cls.name], "provenance", None)
+        if hook is not None:
+            extra[cls.name].update(hook(ctxs[cls.name]))
 
     started = time.perf_counter()
     with RecordingWriter(out_path, force=force) as out:
@@ -104,7 +110,7 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
             for port in cls.outputs:
                 out.add_channel(port.topic, port.schema, metadata={"stage": cls.name})
             out.add_channel(timing_topic(cls.name), StageTiming, metadata={"stage": cls.name, "timing": "1"})
-        _write_metadata(out, parent, ordered, params_of, command, stage_extra or {})
+        _write_metadata(out, parent, ordered, params_of, command, extra)
 
         copied_topics = {info.topic for info in copied}
         previous: dict[str, Any] = {}

@@ -12,16 +12,19 @@ Rules for our own messages (``PROTO_NAME`` starting with ``pipeline.``):
 - ``tuple[float, ...]`` / ``tuple[int, ...]`` become packed repeated fields.
 """
 
+from schemas.cells import GcState, HdcState
 from schemas.geometry import Pose, PoseInFrame, Quaternion, Vector3
 from schemas.image import CompressedImage
 from schemas.odometry import VoOdometry
 from schemas.timing import StageTiming
 
-ALL_SCHEMAS: tuple[type, ...] = (CompressedImage, PoseInFrame, VoOdometry, StageTiming)
+ALL_SCHEMAS: tuple[type, ...] = (CompressedImage, PoseInFrame, VoOdometry, StageTiming, HdcState, GcState)
 
 __all__ = [
     "ALL_SCHEMAS",
     "CompressedImage",
+    "GcState",
+    "HdcState",
     "Pose",
     "PoseInFrame",
     "Quaternion",

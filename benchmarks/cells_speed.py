@@ -1,0 +1,140 @@
+"""Cost of path integration: learned cells (numpy runtime) against the CANN teacher and NeuroSLAM.
+
+Usage: python benchmarks/cells_speed.py [--frames N] [--recording REC.mcap]
+
+Prints one table: per-frame stepping cost (HDCN for yaw and height as a batch of two, plus GCN),
+whole-sequence replay throughput, the teacher's own cost (CANN1D for two rings, the separable 37^3
+CANN), the NeuroSLAM Python port's HDC+GC cost from its timing.json, the peak resident memory of a
+`pipeline run --stages vo,hdcn,gcn`, and the training wall times from the shipped training records.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from models import shipped  # noqa: E402
+from stages.cann import CANN1D, CANN3D, ring_encode  # noqa: E402
+from stages.cellnet import CellNet, load_weights  # noqa: E402
+
+SHARED = REPO.parent / "shared"
+TIMING = SHARED / "reference" / "openneuroslam_kitti07" / "timing.json"
+KITTI = SHARED / "data" / "kitti07_f160"
+
+
+def _best(fn, repeat: int = 5) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _peak_rss_mb() -> float | None:
+    """Peak RSS of `pipeline run --stages vo,hdcn,gcn` on kitti07_f160, in a child process."""
+    if not KITTI.is_dir():
+        return None
+    exe = Path(sys.executable).with_name("pipeline")
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = Path(tmp) / "k.mcap"
+        subprocess.run([str(exe), "ingest", str(KITTI / "image_0_480x270"), "--times", str(KITTI / "times.txt"),
+                        "-o", str(rec)], check=True, capture_output=True)
+        argv = ["pipeline", "run", str(rec), "--stages", "vo,hdcn,gcn", "-o", str(Path(tmp) / "o.mcap")]
+        code = (f"import resource, sys\nfrom pipeline.cli import main\nsys.argv = {argv!r}\n"
+                "try:\n    main()\nexcept SystemExit:\n    pass\n"
+                "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+        out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+        return int(out.stdout.strip().splitlines()[-1]) / 1024
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=2000, help="frames per measurement")
+    args = parser.parse_args(argv)
+    n = args.frames
+    rng = np.random.default_rng(0)
+    yaw = np.cumsum(rng.normal(0, 0.03, size=(2, n)), axis=1)
+    pos3 = np.cumsum(rng.normal(0, 0.03, size=(1, n, 3)), axis=1)
+    enc_h = ring_encode(yaw.T, 37).astype(np.float32)  # (n, 2, 37)
+    enc_g = ring_encode(pos3[0], 37).reshape(n, 1, 111).astype(np.float32)
+    hdcn, gcn = CellNet(load_weights(shipped("hdcn"))), CellNet(load_weights(shipped("gcn")))
+
+    def step_all() -> None:
+        sh, sg = hdcn.init_state(2), gcn.init_state(1)
+        for t in range(n):
+            sh, _ = hdcn.step(sh, enc_h[t])
+            sg, _ = gcn.step(sg, enc_g[t])
+
+    def run_all() -> None:
+        hdcn.run(np.ascontiguousarray(enc_h.transpose(1, 0, 2)))
+        gcn.run(np.ascontiguousarray(enc_g.transpose(1, 0, 2)))
+
+    t1 = CANN1D(num=37)
+    t3 = CANN3D(num=37, dtype=np.float32)
+    steps3 = min(n, 300)
+
+    def teacher1d() -> None:
+        u = np.zeros((2, 37))
+        for t in range(n):
+            u = t1.step(u, t1.stimulus(yaw[:, t]))
+
+    def teacher3d() -> None:
+        u = t3.init_state()
+        for t in range(steps3):
+            u = t3.step(u, pos3[0, t])
+
+    step_us = _best(step_all, 3) / n * 1e6
+    run_fps = n / _best(run_all, 3)
+    t1_us = _best(teacher1d, 3) / n * 1e6
+    t3_ms = _best(teacher3d, 2) / steps3 * 1e3
+    port_ms = json.loads(TIMING.read_text())["path_integration_hdc_plus_gc_ms_per_frame"] if TIMING.is_file() else None
+    rss = _peak_rss_mb()
+    train_s = {}
+    for name in ("hdcn", "gcn"):
+        rec = shipped(name).with_suffix(".train.json")
+        if rec.is_file():
+            data = json.loads(rec.read_text())
+            # command_wall_s: the whole command (teacher data, training, fidelity); older records only
+            # hold wall_s, the training loop.
+            train_s[name] = data.get("command_wall_s", data["wall_s"])
+
+    rows = [
+        ("learned cells, stepping one frame (HDCN yaw+height, GCN)", f"{step_us:.1f}", "us/frame", "<= 100"),
+        ("learned cells, whole-sequence replay", f"{run_fps:,.0f}", "frames/s", ">= 20,000"),
+        ("teacher CANN1D, two rings of 37, one Euler step", f"{t1_us:.1f}", "us/frame", ""),
+        ("teacher CANN 37^3 (separable), one Euler step", f"{t3_ms:.3f}", "ms/frame", ""),
+    ]
+    if port_ms is not None:
+        rows.append(("NeuroSLAM port HDC + GC (timing.json)", f"{port_ms:.2f}", "ms/frame", ""))
+        rows.append(("speed-up of learned cells over the port", f"{port_ms * 1e3 / step_us:,.0f}x", "", ""))
+    if rss is not None:
+        rows.append(("peak RSS of `pipeline run --stages vo,hdcn,gcn`", f"{rss:.0f}", "MB", "< 150"))
+    for name, s in train_s.items():
+        budget = "<= 10" if name == "hdcn" else "<= 30"
+        rows.append((f"training {name} (shipped training record)", f"{s / 60:.1f}", "min", budget))
+    width = max(len(r[0]) for r in rows)
+    print(f"path integration cost, 1 thread, {n} frames")
+    for r in rows:
+        print(f"{r[0]:<{width}}  {r[1]:>10}  {r[2]:<9} {r[3]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

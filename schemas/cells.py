@@ -1,0 +1,64 @@
+"""Decoded states of the head-direction and grid cells, one message per frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+
+@dataclass(frozen=True)
+class HdcState:
+    """Head-direction cells: the decoded yaw and height rings (eq. 7), whatever the backend.
+
+    Angles are ring positions in radians in (-pi, pi]; ``*_cells`` are the same positions in
+    NeuroSLAM's cell units (``cells_per_ring`` cells per turn, in [0, cells_per_ring)). ``*_num``
+    and ``*_den`` are eq. 7's sine and cosine sums, as the backend produced them. The activity
+    arrays (the 37 cells of a ring) are filled only every ``activity_every`` frames and only by
+    backends that have neurons.
+    """
+
+    PROTO_NAME: ClassVar[str] = "pipeline.HdcState"
+    frame: int = 0
+    timestamp: int = 0
+    backend: str = ""
+    yaw_rad: float = 0.0
+    height_rad: float = 0.0
+    yaw_cells: float = 0.0
+    height_cells: float = 0.0
+    yaw_input_rad: float = 0.0
+    height_input_rad: float = 0.0
+    yaw_num: float = 0.0
+    yaw_den: float = 0.0
+    height_num: float = 0.0
+    height_den: float = 0.0
+    yaw_activity: tuple[float, ...] = ()
+    height_activity: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class GcState:
+    """Grid cells: the decoded 3-D position on the torus, per axis (eq. 12 then eq. 7).
+
+    ``x/y/z_cells`` are decoded positions in cells in [0, cells_per_ring); ``input_*_cells`` are the
+    dead-reckoned positions fed in, wrapped the same way; ``*_num``/``*_den`` are the per-axis sine
+    and cosine sums. ``activity`` holds the three per-axis marginals (x then y then z) when recorded.
+    """
+
+    PROTO_NAME: ClassVar[str] = "pipeline.GcState"
+    frame: int = 0
+    timestamp: int = 0
+    backend: str = ""
+    x_cells: float = 0.0
+    y_cells: float = 0.0
+    z_cells: float = 0.0
+    input_x_cells: float = 0.0
+    input_y_cells: float = 0.0
+    input_z_cells: float = 0.0
+    heading_rad: float = 0.0
+    x_num: float = 0.0
+    x_den: float = 0.0
+    y_num: float = 0.0
+    y_den: float = 0.0
+    z_num: float = 0.0
+    z_den: float = 0.0
+    activity: tuple[float, ...] = ()
