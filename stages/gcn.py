@@ -91,10 +91,7 @@ class GcnStage:
         return GcnContext(params, teacher=CANN3D(num=NUM))
 
     def provenance(self, ctx: GcnContext) -> dict[str, str]:
-        if ctx.net is None:
-            return {"backend": ctx.params.backend}
-        return {"backend": ctx.params.backend, "model_sha256": ctx.model_sha256,
-                "weights": str(lc.weights_path("gcn", ctx.params.weights))}
+        return lc.provenance("gcn", ctx.params.backend, ctx.params.weights, ctx.model_sha256 if ctx.net else "")
 
     def init(self, ctx: GcnContext) -> GcnState:
         if ctx.net is not None:

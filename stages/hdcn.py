@@ -81,10 +81,7 @@ class HdcnStage:
         return HdcnContext(params, teacher=CANN1D(num=NUM))
 
     def provenance(self, ctx: HdcnContext) -> dict[str, str]:
-        if ctx.net is None:
-            return {"backend": ctx.params.backend}
-        return {"backend": ctx.params.backend, "model_sha256": ctx.model_sha256,
-                "weights": str(lc.weights_path("hdcn", ctx.params.weights))}
+        return lc.provenance("hdcn", ctx.params.backend, ctx.params.weights, ctx.model_sha256 if ctx.net else "")
 
     def init(self, ctx: HdcnContext) -> HdcnState:
         if ctx.net is not None:

@@ -43,6 +43,13 @@ def load_net(stage: str, weights: str, input_size: int, output_size: int) -> tup
     return CellNet(w), weights_sha256(path)
 
 
+def provenance(stage: str, backend: str, weights: str, model_sha256: str) -> dict[str, str]:
+    """The stage record's extra fields: the backend, and for the network its weights and their sha256."""
+    if not model_sha256:
+        return {"backend": backend}
+    return {"backend": backend, "model_sha256": model_sha256, "weights": str(weights_path(stage, weights))}
+
+
 def to_cells(angle: float, cells_per_ring: float) -> float:
     """Ring angle (radians) -> position in cells in [0, cells_per_ring)."""
     c = (angle % (2 * math.pi)) / (2 * math.pi) * cells_per_ring
