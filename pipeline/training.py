@@ -58,12 +58,14 @@ from stages.cellnet import (
 __all__ = [
     "GCN_CONFIG",
     "HDCN_CONFIG",
+    "DEFAULT_THREADS",
     "CellNetModule",
     "MakeBatch",
     "TrainResult",
     "build_torch_model",
     "export_onnx",
     "export_weights",
+    "onnx_names",
     "torch_from_weights",
     "train",
 ]
@@ -72,8 +74,10 @@ MakeBatch = Callable[[np.random.Generator, int], tuple[np.ndarray, np.ndarray]]
 """``make_batch(rng, count) -> (inputs (count, T, input_size), labels (count, T, output_size))``, float32."""
 
 DEFAULT_THREADS = 1
-"""Torch threads for training. One is faster than two on the 2-core reference machine for these small
-LSTMs (batch 12 x 500 steps; see the handover notes) and immune to a busy second core."""
+"""Torch threads for training. Seconds per epoch of 12 x 500 steps on the 2-core reference VM (data
+made beforehand, idle host), 1 vs 2 threads: HDCN batch 1 (the default) 0.13 vs 0.16, batch 12
+0.063 vs 0.063; GCN batch 1 0.38 vs 0.44, batch 12 0.23 vs 0.19. With the other core busy, 2 threads
+collapse (GCN batch 1: 2.7-8.9 s per epoch), 1 does not."""
 
 _ACT: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
     "linear": lambda v: v,
@@ -317,9 +321,10 @@ def onnx_names(layers: int) -> tuple[list[str], list[str]]:
 def export_onnx(weights: CellNetWeights, path: str | Path, batch: int = 1) -> Path:
     """Write a single-step model (x (batch, input), h0_l/c0_l (batch, H) -> y, h1_l/c1_l) as one file.
 
-    torch.onnx's default (dynamo) exporter, opset 18+, weights inside the file (``external_data=False``),
-    a dynamic batch axis; ``batch`` only sizes the example inputs. Distinct example tensors for every
-    state input: torch.export aliases identical objects, and the graph would then ignore one of them.
+    torch.onnx's default (dynamo) exporter (opset 20 with torch 2.13), the weights inside the file
+    (``external_data=False``), a dynamic batch axis; ``batch`` only sizes the example inputs.
+    Distinct example tensors for every state input: torch.export aliases identical objects, and the
+    graph would then ignore one of them.
     """
     try:
         import onnxscript  # noqa: F401  (the dynamo exporter needs it)

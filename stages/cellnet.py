@@ -22,9 +22,19 @@ contiguous slice ``[h_{l-1}, 1, h_l, 1]`` and one matmul computes ``W_ih x + W_h
 rows fold the bias in). The gate rows are reordered to o, i, f, g with o, i, f pre-scaled by 0.5, so
 one ``tanh`` serves all four gates (sigmoid(z) = 0.5 + 0.5 tanh(z / 2)); the c of each layer sits
 after its g rows, so ``[i, f] * [g, c]`` is one multiply and ``c' = i g + f c`` one add. A linear
-head folds into the output layer (one matmul). ``run`` goes further: the FC layers and layer 0's
-input projection are done for all steps at once, and the layers advance as a wavefront (at
-iteration k, layer l does step k - l), so each elementwise operation covers all layers at once.
+head folds into the output layer (one matmul). ``step`` skips copying the state in when it is the
+state it returned last (the buffers hold it already; states are read-only).
+
+``run`` goes further: the FC layers and layer 0's input projection are done for all steps at once,
+and the layers advance as a wavefront (at iteration k, layer l does step k - l, reading the h the
+previous iteration wrote), laid out gate-major across layers, so each elementwise operation is one
+call on contiguous memory for all layers; small networks (HDCN) do all layers' matmuls as one.
+
+Measured (OPENBLAS_NUM_THREADS=1, one core of the 2-core reference VM, random weights; best of 3
+runs on an idle host; the host's speed varies, up to 2x slower at times): ``step`` HDCN batch 2
+21-22 us, GCN batch 1 37-44 us, 59-65 us per frame together (64-73 us when alternating, as the stages
+do); ``run`` HDCN batch 2 16-17 us/frame, GCN 26-27 us/frame, 22,700-23,700 frames/s for both.
+float64 is 2-3x slower; onnxruntime (the exported step model, 1 thread) takes 52 and 79 us.
 
 A ``CellNet`` keeps scratch buffers per batch size: one instance is not for concurrent use from
 several threads (make one per thread; they can share the weights).
