@@ -10,10 +10,7 @@ CANN), the NeuroSLAM Python port's HDC+GC cost from its timing.json, the peak re
 
 from __future__ import annotations
 
-import os
-
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+from _bench import SHARED  # first: sets the thread limits before numpy loads
 
 import argparse
 import json
@@ -25,15 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
 from models import shipped  # noqa: E402
 from stages.cann import CANN1D, CANN3D, ring_encode  # noqa: E402
 from stages.cellnet import CellNet, load_weights  # noqa: E402
 
-SHARED = REPO.parent / "shared"
 TIMING = SHARED / "reference" / "openneuroslam_kitti07" / "timing.json"
 KITTI = SHARED / "data" / "kitti07_f160"
 

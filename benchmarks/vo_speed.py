@@ -8,11 +8,7 @@ of N repeats over all frames, which is the least noisy estimate on a shared mach
 
 from __future__ import annotations
 
-import os
-
-# One thread for numpy's BLAS and OpenCV, set before numpy is imported: the VO target is per core.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+from _bench import SHARED  # first: sets the thread limits before numpy loads
 
 import argparse
 import json
@@ -23,14 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    # Run as a plain script from a checkout, with or without an editable install.
-    sys.path.insert(0, str(REPO))
-
 from stages.scanline_vo import ScanlineVoParams, build_kernels, init_state, step
 
-SHARED = REPO.parent / "shared"
 DEFAULT_DATA = SHARED / "data" / "kitti07_f160" / "image_0_480x270"
 DEFAULT_TIMING = SHARED / "reference" / "openneuroslam_kitti07" / "timing.json"
 

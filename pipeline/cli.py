@@ -112,8 +112,7 @@ def ingest(source: Path, output: Path | None, times: Path | None, fps: float | N
 
 # --- run / replay -------------------------------------------------------------------------------
 
-def _resolve_params(names: list[str], preset: str | None, sets: tuple[str, ...],
-                    base: dict[str, dict[str, Any]] | None = None) -> list[tuple[type, Any]]:
+def _resolve_params(names: list[str], preset: str | None, sets: tuple[str, ...]) -> list[tuple[type, Any]]:
     from pipeline import config, registry
 
     classes = [registry.get(n) for n in names]
@@ -121,7 +120,7 @@ def _resolve_params(names: list[str], preset: str | None, sets: tuple[str, ...],
     overrides = config.parse_sets(sets, names)
     staged = []
     for cls in classes:
-        values: dict[str, Any] = dict((base or {}).get(cls.name, {}))
+        values: dict[str, Any] = {}
         table = preset_values.get(cls.name, {})
         if not isinstance(table, dict):
             raise PipelineError(f"preset {preset}: [{cls.name}] must be a table")

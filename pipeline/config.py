@@ -124,7 +124,6 @@ def params_from_json(cls: type, stage: str, text: str, overrides: dict[str, Any]
         raise ConfigError(f"stage {stage}: recorded parameters are not valid JSON ({exc})") from None
     types = _field_types(cls)
     # Parameters a newer stage version added take their defaults; removed ones are refused.
-    values = {k: v for k, v in values.items()}
     stale = sorted(set(values) - set(types))
     if stale:
         raise ConfigError(f"stage {stage}: recorded parameters {', '.join(stale)} are unknown to this "

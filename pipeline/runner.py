@@ -93,7 +93,7 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
     except (ValueError, OSError) as exc:
         raise PipelineError(f"stage setup failed: {exc}") from None
     states = {cls.name: instances[cls.name].init(ctxs[cls.name]) for cls in ordered}
-    extra = {name: dict(stage_extra.get(name, {})) for name in ctxs} if stage_extra else {n: {} for n in ctxs}
+    extra = {name: dict((stage_extra or {}).get(name, {})) for name in ctxs}
     for cls in ordered:
         # Optional hook: what a stage's setup resolved (backend, model sha256) goes into its record.
         hook = getattr(instances[cls.name], "provenance", None)

@@ -12,8 +12,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from stages.cann import wrap_angle
-from stages.sequences import scoring_mask
+from stages.cann import CANN1D, CANN3D, wrap_angle
+from stages.cell_data import NUM, decode_angles, gcn_inputs, hdcn_inputs
+from stages.sequences import random_batch, random_batch_3d, scoring_mask, test_length
 
 
 @dataclass(frozen=True)
@@ -47,18 +48,12 @@ def score(net_angles: np.ndarray, teacher_angles: np.ndarray, jump_sizes: np.nda
 
 
 def _lengths(rng: np.random.Generator, count: int, length: int | None) -> list[int]:
-    from stages.sequences import test_length
-
     return [int(length) if length else int(test_length(rng)) for _ in range(count)]
 
 
 def evaluate_hdcn(net: object, rng: np.random.Generator, sequences: int = 20, length: int | None = None,
                   settle_steps: int = 10) -> FidelityStats:
     """HDCN against CANN1D on fresh random test sequences (3,750-5,000 steps unless ``length``)."""
-    from stages.cann import CANN1D
-    from stages.cell_data import NUM, decode_angles, hdcn_inputs
-    from stages.sequences import random_batch
-
     teacher = CANN1D(num=NUM)
     errs, masks = [], []
     for n in _lengths(rng, sequences, length):
@@ -73,10 +68,6 @@ def evaluate_hdcn(net: object, rng: np.random.Generator, sequences: int = 20, le
 def evaluate_gcn(net: object, rng: np.random.Generator, sequences: int = 20, length: int | None = None,
                  settle_steps: int = 10) -> dict[str, FidelityStats]:
     """GCN against the 37^3 teacher, per axis, on fresh random 3-D test sequences."""
-    from stages.cann import CANN3D
-    from stages.cell_data import NUM, decode_angles, gcn_inputs
-    from stages.sequences import random_batch_3d
-
     teacher = CANN3D(num=NUM, dtype=np.float32)
     errs: list[list[np.ndarray]] = [[], [], []]
     masks: list[list[np.ndarray]] = [[], [], []]

@@ -50,13 +50,9 @@ class GcnParams:
     """Record the three per-axis marginals every this many frames (cann backend only); 0: never."""
 
     def __post_init__(self) -> None:
-        lc.check_backend("gcn", self.backend)
+        lc.check_params(self.backend, self.cells_per_ring, self.activity_every)
         if self.heading not in HEADINGS:
             raise ValueError(f"heading must be one of {', '.join(HEADINGS)}, got {self.heading!r}")
-        if self.cells_per_ring <= 0:
-            raise ValueError(f"cells_per_ring must be positive, got {self.cells_per_ring}")
-        if self.activity_every < 0:
-            raise ValueError(f"activity_every must be >= 0, got {self.activity_every}")
 
 
 @dataclass(frozen=True)
@@ -121,7 +117,7 @@ class GcnStage:
         else:
             assert ctx.teacher is not None
             cells = ctx.teacher.step(state.cells, pos)
-            marg = np.stack([cells.sum(axis=(1, 2)), cells.sum(axis=(0, 2)), cells.sum(axis=(0, 1))])  # eq. 12
+            marg = ctx.teacher.marginals_of(cells)
             terms = ctx.teacher.decode_terms(marg)
             if lc.activity_due(inputs.frame, p.activity_every):
                 activity = marg

@@ -10,7 +10,7 @@ as one batch of two.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -43,11 +43,7 @@ class HdcnParams:
     """Record the 37 neurons of each ring every this many frames (cann backend only); 0: never."""
 
     def __post_init__(self) -> None:
-        lc.check_backend("hdcn", self.backend)
-        if self.cells_per_ring <= 0:
-            raise ValueError(f"cells_per_ring must be positive, got {self.cells_per_ring}")
-        if self.activity_every < 0:
-            raise ValueError(f"activity_every must be >= 0, got {self.activity_every}")
+        lc.check_params(self.backend, self.cells_per_ring, self.activity_every)
 
 
 @dataclass(frozen=True)
@@ -64,7 +60,6 @@ class HdcnState:
     height_in: float = 0.0
     cells: Any = None
     """The backend's state: the network's LSTM state, or the teacher's U (2 x 37)."""
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 class HdcnStage:

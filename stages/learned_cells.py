@@ -18,9 +18,14 @@ from stages.cellnet import CellNet, WeightsError, load_weights, weights_sha256
 BACKENDS = ("ann", "cann")
 
 
-def check_backend(stage: str, backend: str) -> None:
+def check_params(backend: str, cells_per_ring: float, activity_every: int) -> None:
+    """Validation of the parameters the hdcn and gcn stages share (ValueError names the field)."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if cells_per_ring <= 0:
+        raise ValueError(f"cells_per_ring must be positive, got {cells_per_ring}")
+    if activity_every < 0:
+        raise ValueError(f"activity_every must be >= 0, got {activity_every}")
 
 
 def weights_path(stage: str, weights: str) -> Path:
