@@ -402,5 +402,16 @@ def presets() -> None:
         click.echo(f"{name:<16} {config.preset_description(name)}")
 
 
+def _register_command_modules() -> None:
+    import importlib
+
+    from pipeline.commands import COMMAND_MODULES
+
+    for module in COMMAND_MODULES:
+        main.add_command(importlib.import_module(f"pipeline.commands.{module}").command)
+
+
+_register_command_modules()
+
 if __name__ == "__main__":
     main()

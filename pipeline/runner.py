@@ -117,6 +117,7 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
         seen: set[int] = set()
         totals = {cls.name: 0.0 for cls in ordered}
         frames = 0
+        last_frame, last_t = 0, 0
         for group in _group_by_frame(parent.messages()):
             frame = group[0].frame
             if frame in seen:
@@ -159,15 +160,37 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
                 outputs_now.update(result)
                 out.write(timing_topic(name), StageTiming(frame, t_ns, name, dt_ms), frame, t_ns)
             previous = {**current, **outputs_now}
+            last_frame, last_t = frame, t_ns
             frames += 1
             if progress is not None:
                 progress(1)
+        if frames:
+            _finish(ordered, instances, ctxs, states, out, last_frame, last_t, totals)
         wall = time.perf_counter() - started
         stage_ms = {n: (t / frames if frames else 0.0) for n, t in totals.items()}
         out.add_metadata(provenance.RUN_SUMMARY, {
             "frames": str(frames), "wall_s": f"{wall:.3f}",
             "stage_ms_per_frame": json.dumps({k: round(v, 4) for k, v in stage_ms.items()}, sort_keys=True)})
     return RunResult(Path(out_path), frames, wall, stage_ms, sorted(produced & set(parent.channels)))
+
+
+def _finish(ordered: list[type], instances: dict[str, Any], ctxs: dict[str, Any], states: dict[str, Any],
+            out: RecordingWriter, frame: int, t_ns: int, totals: dict[str, float]) -> None:
+    """Optional stage hook ``finish(ctx, state) -> {topic: message}``, called once after the last frame.
+
+    What it returns is written at the last frame's index and time (the experience map's final graph and
+    corrected trajectory); its cost counts toward the stage's total but has no timing message.
+    """
+    for cls in ordered:
+        hook = getattr(instances[cls.name], "finish", None)
+        if hook is None:
+            continue
+        t0 = time.perf_counter()
+        result = hook(ctxs[cls.name], states[cls.name])
+        totals[cls.name] += (time.perf_counter() - t0) * 1e3
+        for port in cls.outputs:
+            if port.topic in result:
+                out.write(port.topic, result[port.topic], frame, t_ns)
 
 
 def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type], params_of: dict[str, Any],

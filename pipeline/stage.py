@@ -64,3 +64,7 @@ class Stage(Protocol):
     def init(self, ctx: Any) -> Any: ...
 
     def step(self, ctx: Any, state: Any, inputs: FrameInputs) -> tuple[Any, dict[str, Any]]: ...
+
+    # Optional hooks, looked up with getattr by the runner:
+    #   provenance(ctx) -> dict[str, str]   extra fields of the stage's record (backend, model sha256)
+    #   finish(ctx, state) -> {topic: msg}   messages written once after the last frame, at its index

@@ -13,22 +13,28 @@ Rules for our own messages (``PROTO_NAME`` starting with ``pipeline.``):
 """
 
 from schemas.cells import GcState, HdcState
+from schemas.expmap import ExpmapGraph, Trajectory
 from schemas.geometry import Pose, PoseInFrame, Quaternion, Vector3
 from schemas.image import CompressedImage
 from schemas.odometry import VoOdometry
+from schemas.templates import VtMatch
 from schemas.timing import StageTiming
 
-ALL_SCHEMAS: tuple[type, ...] = (CompressedImage, PoseInFrame, VoOdometry, StageTiming, HdcState, GcState)
+ALL_SCHEMAS: tuple[type, ...] = (CompressedImage, PoseInFrame, VoOdometry, StageTiming, HdcState, GcState,
+                                 VtMatch, ExpmapGraph, Trajectory)
 
 __all__ = [
     "ALL_SCHEMAS",
     "CompressedImage",
+    "ExpmapGraph",
     "GcState",
     "HdcState",
     "Pose",
     "PoseInFrame",
     "Quaternion",
     "StageTiming",
+    "Trajectory",
     "Vector3",
     "VoOdometry",
+    "VtMatch",
 ]

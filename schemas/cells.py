@@ -33,6 +33,10 @@ class HdcState:
     height_den: float = 0.0
     yaw_activity: tuple[float, ...] = ()
     height_activity: tuple[float, ...] = ()
+    sheet: tuple[float, ...] = ()
+    """NeuroSLAM backend: the 36x36 yaw-height activity sheet, yaw-major (index yaw*36 + height)."""
+    sheet_shape: tuple[int, ...] = ()
+    """Shape of ``sheet`` ((36, 36) when recorded)."""
 
 
 @dataclass(frozen=True)
@@ -62,3 +66,9 @@ class GcState:
     z_num: float = 0.0
     z_den: float = 0.0
     activity: tuple[float, ...] = ()
+    active_index: tuple[int, ...] = ()
+    """NeuroSLAM backend: flat indices (x*36*36 + y*36 + z) of the cube's cells with activity > 0."""
+    active_value: tuple[float, ...] = ()
+    """NeuroSLAM backend: the activity of each cell in ``active_index``."""
+    cube_shape: tuple[int, ...] = ()
+    """Shape of the cube the indices refer to ((36, 36, 36) when recorded)."""

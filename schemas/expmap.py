@@ -1,0 +1,55 @@
+"""The experience map: its graph, and the trajectory it yields once relaxed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+
+@dataclass(frozen=True)
+class ExpmapGraph:
+    """A snapshot of the experience map (eq. 13-17): node poses after relaxation, and the links.
+
+    Positions are in VO units (NeuroSLAM's trans_v), in the odometry frame (x forward at the start,
+    z up); yaw in radians in (-pi, pi]. ``link_from[k] -> link_to[k]`` is link k. ``final`` marks the
+    snapshot written after the last frame.
+    """
+
+    PROTO_NAME: ClassVar[str] = "pipeline.ExpmapGraph"
+    frame: int = 0
+    timestamp: int = 0
+    current_id: int = 0
+    num_nodes: int = 0
+    num_links: int = 0
+    final: bool = False
+    node_x: tuple[float, ...] = ()
+    node_y: tuple[float, ...] = ()
+    node_z: tuple[float, ...] = ()
+    node_yaw: tuple[float, ...] = ()
+    node_frame: tuple[int, ...] = ()
+    """Frame at which each node was created."""
+    link_from: tuple[int, ...] = ()
+    link_to: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A whole trajectory in one message: one pose per frame, arrays of equal length.
+
+    The experience map writes its final corrected trajectory this way after the last frame: each
+    frame's pose is that of the experience active at the frame, after the final relaxation, composed
+    with the motion dead-reckoned since the experience was activated.
+    """
+
+    PROTO_NAME: ClassVar[str] = "pipeline.Trajectory"
+    frame: int = 0
+    timestamp: int = 0
+    frames: tuple[int, ...] = ()
+    timestamps: tuple[int, ...] = ()
+    """Sensor time of each pose, nanoseconds."""
+    x: tuple[float, ...] = ()
+    y: tuple[float, ...] = ()
+    z: tuple[float, ...] = ()
+    yaw: tuple[float, ...] = ()
+    node_id: tuple[int, ...] = ()
+    """The experience each pose belongs to."""
