@@ -71,24 +71,39 @@ def main() -> None:
 # --- ingest -------------------------------------------------------------------------------------
 
 @main.command()
-@click.argument("source", type=click.Path(path_type=Path))
+@click.argument("source", type=click.Path(path_type=Path), required=False)
 @click.option("-o", "--output", type=click.Path(path_type=Path), help="Recording to write "
-              "[default: recordings/<source name>.mcap].")
-@click.option("--times", type=click.Path(path_type=Path), help="KITTI times.txt or a TUM 't path' list.")
-@click.option("--fps", type=float, help="Frame rate, when the source has no timestamps.")
+              "[default: recordings/<source or odometry name>.mcap].")
+@click.option("--times", type=click.Path(path_type=Path), help="KITTI times.txt or a TUM 't path' list "
+              "(without SOURCE: the times of KITTI odometry poses).")
+@click.option("--fps", type=float, help="Frame rate, when the source (or KITTI odometry) has no timestamps.")
 @click.option("--gt", type=click.Path(path_type=Path), help="Ground-truth file.")
 @click.option("--gt-format", type=click.Choice(["tum", "kitti"]), help="Format of --gt.")
+@click.option("--odometry", type=click.Path(path_type=Path), help="Import odometry (wheel, IMU, another VO) as "
+              "/vo/odometry + /vo/pose, which the cells and the map read; SOURCE is then optional.")
+@click.option("--odometry-format", type=click.Choice(["tum", "kitti", "csv"]), help="tum: 't x y z qx qy qz qw'; "
+              "kitti: 3x4 [R|t] per line; csv: header 't,x,y,z,yaw' (poses) or 't,trans,dyaw,dz' (increments).")
+@click.option("--odometry-scale", type=float, default=1.0, show_default=True,
+              help="Grid cells per metre (NeuroSLAM's VO moves about 0.7 per metre on KITTI, at most 0.4 a frame).")
+@click.option("--odometry-yaw", type=click.Choice(["heading", "motion"]), default="heading", show_default=True,
+              help="heading: turn with the body's orientation; motion: with the direction of travel "
+              "(dead reckoning then reproduces the path exactly).")
+@click.option("--odometry-axes", type=click.Choice(["robot", "camera", "zup-camera"]),
+              help="robot: z up, x forward [tum default]; camera: y down, z forward, as KITTI [kitti default]; "
+              "zup-camera: z up, camera z forward (TUM RGB-D ground truth).")
 @click.option("--topic", help="Image channel of an MCAP source (needed when it has several).")
 @click.option("--every", type=int, default=None, help="Keep every Nth frame (NeuroSLAM's frame step).")
 @click.option("--skip-bad", is_flag=True, help="Leave out unreadable images (listed in the metadata).")
 @click.option("--preset", help="Take --gt-format, --fps and --every defaults from a preset.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
-def ingest(source: Path, output: Path | None, times: Path | None, fps: float | None, gt: Path | None,
-           gt_format: str | None, topic: str | None, every: int | None, skip_bad: bool, preset: str | None,
-           force: bool) -> None:
-    """Record an image folder, a video file or an MCAP bag as /camera/image (+ /groundtruth/pose)."""
+def ingest(source: Path | None, output: Path | None, times: Path | None, fps: float | None, gt: Path | None,
+           gt_format: str | None, odometry: Path | None, odometry_format: str | None, odometry_scale: float,
+           odometry_yaw: str, odometry_axes: str | None, topic: str | None, every: int | None, skip_bad: bool,
+           preset: str | None, force: bool) -> None:
+    """Record an image folder, a video file or an MCAP bag as /camera/image (+ /groundtruth/pose), and/or
+    odometry from another source as /vo/odometry (then `pipeline run REC --stages hdcn,gcn,expmap`)."""
     from pipeline import config
-    from pipeline.ingest import IngestOptions
+    from pipeline.ingest import NOTHING_TO_INGEST, IngestOptions
     from pipeline.ingest import ingest as do_ingest
 
     _cv_one_thread()
@@ -98,16 +113,28 @@ def ingest(source: Path, output: Path | None, times: Path | None, fps: float | N
         raise PipelineError(f"preset {preset}: unknown [ingest] keys {', '.join(sorted(set(defaults) - known))}")
     opts = IngestOptions(times=times, fps=fps if fps is not None else defaults.get("fps"), gt=gt,
                          gt_format=gt_format or (defaults.get("gt_format") if gt else None), topic=topic,
-                         skip_bad=skip_bad, every=every or int(defaults.get("every", 1)))
-    output = output or Path("recordings") / f"{source.stem or source.name}.mcap"
-    with _progress(None, f"ingest {source.name}") as bar:
+                         skip_bad=skip_bad, every=every or int(defaults.get("every", 1)), odometry=odometry,
+                         odometry_format=odometry_format, odometry_scale=odometry_scale, odometry_yaw=odometry_yaw,
+                         odometry_axes=odometry_axes)
+    named = source if source is not None else odometry
+    if named is None:
+        raise PipelineError(NOTHING_TO_INGEST)
+    output = output or Path("recordings") / f"{named.stem or named.name}.mcap"
+    with _progress(None, f"ingest {named.name}") as bar:
         res = do_ingest(source, output, opts, force=force, command=_command_line(), progress=bar)
-    msg = f"wrote {res.path}: {res.frames} frames {res.width}x{res.height}"
+    if source is None:
+        msg = f"wrote {res.path}: {res.frames} frames of odometry from {odometry} (no images)"
+    else:
+        msg = f"wrote {res.path}: {res.frames} frames {res.width}x{res.height}"
+        if odometry:
+            msg += f", odometry at {res.odometry_frames}"
     if opts.gt:
         msg += f", {res.gt_frames} ground-truth poses"
     if res.skipped:
         msg += f", skipped {len(res.skipped)} unreadable ({', '.join(str(s['name']) for s in res.skipped[:5])})"
     click.echo(msg)
+    for warning in res.warnings:
+        click.echo(f"warning: {warning}", err=True)
 
 
 # --- run / replay -------------------------------------------------------------------------------
@@ -136,6 +163,20 @@ def _report(result: Any) -> None:
     click.echo(f"wrote {result.path}: {result.frames} frames in {result.wall_s:.2f} s ({fps:.0f} frames/s; {per})")
 
 
+_viz_option = click.option(
+    "--viz", "viz_text", metavar="spawn|connect[=URL]|serve[=PORT]|save=FILE.rrd|none",
+    help="Show the run live in rerun (several: comma-separated) [default: spawn on a terminal with a "
+         "display, none when headless or in CI].")
+
+
+def _viz_sink(viz_text: str | None, output: Path, force: bool) -> Any:
+    """The live viewer sink of a run (None: nothing to show); rerun loads only when it is used."""
+    from pipeline import viz
+
+    return viz.live_sink(viz.parse_viz(viz_text), str(output.resolve()),
+                         lambda text: click.echo(f"warning: {text}", err=True), force=force)
+
+
 @main.command()
 @click.argument("recording", type=click.Path(path_type=Path))
 @click.option("-o", "--output", type=click.Path(path_type=Path),
@@ -144,8 +185,9 @@ def _report(result: Any) -> None:
 @click.option("--preset", help="Preset name (see `pipeline presets`) or a .toml file.")
 @click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a parameter.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
+@_viz_option
 def run(recording: Path, output: Path | None, stage_list: str, preset: str | None, sets: tuple[str, ...],
-        force: bool) -> None:
+        force: bool, viz_text: str | None) -> None:
     """Run stages over a recording and write a new one naming it as parent."""
     from pipeline.recording import Recording
     from pipeline.runner import run_stages
@@ -160,9 +202,12 @@ def run(recording: Path, output: Path | None, stage_list: str, preset: str | Non
     output = output or recording.with_name(f"{recording.stem}-{'-'.join(names)}.mcap")
     count = max((rec.channels[t].message_count for c, _ in staged for t in (p.topic for p in c.inputs)
                  if t in rec.channels), default=None)
+    sink = _viz_sink(viz_text, output, force)
     with _progress(count, f"run {','.join(names)}") as bar:
-        result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar)
+        result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar, sink=sink)
     _report(result)
+    if sink is not None:
+        sink.linger()
 
 
 @main.command()
@@ -172,7 +217,9 @@ def run(recording: Path, output: Path | None, stage_list: str, preset: str | Non
 @click.option("-o", "--output", type=click.Path(path_type=Path),
               help="Recording to write [default: <recording>-replay-<stage>.mcap beside it].")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
-def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path | None, force: bool) -> None:
+@_viz_option
+def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path | None, force: bool,
+           viz_text: str | None) -> None:
     """Rerun one stage from its recorded inputs and parameters; print what changed."""
     from pipeline import config, provenance, registry
     from pipeline.compare import diff_channel
@@ -200,9 +247,13 @@ def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path
     output = output or recording.with_name(f"{recording.stem}-replay-{stage_name}.mcap")
     count = max((rec.channels[p.topic].message_count for p in cls.inputs if p.topic in rec.channels),
                 default=None)
+    sink = _viz_sink(viz_text, output, force)
     with _progress(count, f"replay {stage_name}") as bar:
-        result = run_stages(rec, output, [(cls, params)], command=_command_line(), force=force, progress=bar)
+        result = run_stages(rec, output, [(cls, params)], command=_command_line(), force=force, progress=bar,
+                            sink=sink)
     _report(result)
+    if sink is not None:
+        sink.linger()
     new = Recording(result.path)
     for port in cls.outputs:
         if port.topic not in rec.channels:

@@ -157,12 +157,16 @@ def preset_names() -> list[str]:
 def load_preset(name: str) -> dict[str, Any]:
     """A preset by name (``configs/NAME.toml``) or path; tables are stage names (and ``ingest``)."""
     path = Path(name)
-    if name.endswith(".toml") and path.is_file():
+    if name.endswith(".toml"):
+        if not path.is_file():
+            raise ConfigError(f"preset file {name} does not exist (or give a preset name: "
+                              f"{', '.join(preset_names())})")
         text = path.read_text()
     else:
         candidate = resources.files("configs") / f"{name}.toml"
         if not candidate.is_file():
-            raise ConfigError(f"unknown preset {name!r} (presets: {', '.join(preset_names())})")
+            raise ConfigError(f"unknown preset {name!r} (presets: {', '.join(preset_names())}; `pipeline presets` "
+                              f"describes them; or give the path of a .toml file)")
         text = candidate.read_text()
     try:
         data = tomllib.loads(text)

@@ -12,16 +12,33 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from pipeline import codec, provenance, registry
 from pipeline.config import params_dict
 from pipeline.errors import PipelineError
 from pipeline.recording import RawMessage, Recording, RecordingWriter
 from pipeline.stage import FrameInputs, StageError
-from schemas import StageTiming
+from schemas import ALL_SCHEMAS, StageTiming
 
 ProgressFn = Callable[[int], None]
+_SCHEMA_BY_NAME = {cls.PROTO_NAME: cls for cls in ALL_SCHEMAS}
+
+
+class FrameSink(Protocol):
+    """Something that watches a run frame by frame (a live viewer). It never changes what is recorded.
+
+    ``open`` gets every channel of the output whose message type is known (copied and produced) and
+    returns the copied ones it wants decoded; ``frame`` gets, per frame, those messages plus the stage
+    outputs and timings (the ``finish`` outputs come as one more call at the last frame); ``close`` is
+    called once at the end, also when the run fails.
+    """
+
+    def open(self, channels: dict[str, type]) -> set[str]: ...
+
+    def frame(self, frame: int, t_ns: int, messages: dict[str, Any]) -> None: ...
+
+    def close(self) -> None: ...
 
 
 def timing_topic(stage_name: str) -> str:
@@ -74,8 +91,20 @@ def _external_inputs(parent: Recording, staged: list[tuple[type, Any]], produced
 
 def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, command: str,
                force: bool = False, progress: ProgressFn | None = None,
-               stage_extra: dict[str, dict[str, str]] | None = None) -> RunResult:
-    """Run ``staged`` (stage class, params) over ``parent`` and write ``out_path``."""
+               stage_extra: dict[str, dict[str, str]] | None = None, sink: FrameSink | None = None
+               ) -> RunResult:
+    """Run ``staged`` (stage class, params) over ``parent`` and write ``out_path``; ``sink`` watches."""
+    try:
+        return _run(parent, out_path, staged, command=command, force=force, progress=progress,
+                    stage_extra=stage_extra, sink=sink)
+    finally:
+        if sink is not None:
+            sink.close()
+
+
+def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, command: str, force: bool,
+         progress: ProgressFn | None, stage_extra: dict[str, dict[str, str]] | None, sink: FrameSink | None
+         ) -> RunResult:
     ordered = registry.order([cls for cls, _ in staged])
     params_of = {cls.name: p for cls, p in staged}
     produced = {p.topic for cls in ordered for p in cls.outputs} | {timing_topic(c.name) for c in ordered}
@@ -113,6 +142,8 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
         _write_metadata(out, parent, ordered, params_of, command, extra)
 
         copied_topics = {info.topic for info in copied}
+        watched = _open_sink(sink, copied, ordered)
+        watch_decoders = {t: parent.decoder(t) for t in watched}
         previous: dict[str, Any] = {}
         seen: set[int] = set()
         totals = {cls.name: 0.0 for cls in ordered}
@@ -125,18 +156,21 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
                                     f"frames must be in time order")
             seen.add(frame)
             current: dict[str, Any] = {}
+            shown: dict[str, Any] = {}
             t_ns = group[0].log_time
             for m in group:
                 if m.topic in copied_topics:
                     out.write_raw(m.topic, m.data, m.frame, m.log_time, m.publish_time)
                 if m.topic in externals and m.topic not in current:
-                    try:
-                        current[m.topic] = codec.from_proto(externals[m.topic], decoders[m.topic](m.data))
-                    except codec.CodecError as exc:
-                        raise PipelineError(f"{parent.path}: {m.topic} at frame {frame}: {exc}") from None
+                    current[m.topic] = _decode(parent, externals[m.topic], decoders[m.topic], m)
                     if m.topic in clock_topics:
                         t_ns = m.log_time
+                if m.topic in watched and m.topic not in shown:
+                    shown[m.topic] = current.get(m.topic) or _decode(parent, watched[m.topic],
+                                                                     watch_decoders[m.topic], m)
             if not clock_topics & current.keys():
+                if sink is not None and shown:
+                    sink.frame(frame, t_ns, shown)
                 continue
             outputs_now: dict[str, Any] = {}
             for cls in ordered:
@@ -158,14 +192,21 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
                     if port.topic in result:
                         out.write(port.topic, result[port.topic], frame, t_ns)
                 outputs_now.update(result)
-                out.write(timing_topic(name), StageTiming(frame, t_ns, name, dt_ms), frame, t_ns)
+                timing = StageTiming(frame, t_ns, name, dt_ms)
+                out.write(timing_topic(name), timing, frame, t_ns)
+                if sink is not None:
+                    shown[timing_topic(name)] = timing
+            if sink is not None:
+                sink.frame(frame, t_ns, {**shown, **{t: outputs_now[t] for t in produced if t in outputs_now}})
             previous = {**current, **outputs_now}
             last_frame, last_t = frame, t_ns
             frames += 1
             if progress is not None:
                 progress(1)
         if frames:
-            _finish(ordered, instances, ctxs, states, out, last_frame, last_t, totals)
+            final = _finish(ordered, instances, ctxs, states, out, last_frame, last_t, totals)
+            if sink is not None and final:
+                sink.frame(last_frame, last_t, final)
         wall = time.perf_counter() - started
         stage_ms = {n: (t / frames if frames else 0.0) for n, t in totals.items()}
         out.add_metadata(provenance.RUN_SUMMARY, {
@@ -175,12 +216,13 @@ def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]]
 
 
 def _finish(ordered: list[type], instances: dict[str, Any], ctxs: dict[str, Any], states: dict[str, Any],
-            out: RecordingWriter, frame: int, t_ns: int, totals: dict[str, float]) -> None:
+            out: RecordingWriter, frame: int, t_ns: int, totals: dict[str, float]) -> dict[str, Any]:
     """Optional stage hook ``finish(ctx, state) -> {topic: message}``, called once after the last frame.
 
     What it returns is written at the last frame's index and time (the experience map's final graph and
     corrected trajectory); its cost counts toward the stage's total but has no timing message.
     """
+    written: dict[str, Any] = {}
     for cls in ordered:
         hook = getattr(instances[cls.name], "finish", None)
         if hook is None:
@@ -191,6 +233,27 @@ def _finish(ordered: list[type], instances: dict[str, Any], ctxs: dict[str, Any]
         for port in cls.outputs:
             if port.topic in result:
                 out.write(port.topic, result[port.topic], frame, t_ns)
+                written[port.topic] = result[port.topic]
+    return written
+
+
+def _open_sink(sink: FrameSink | None, copied: list[Any], ordered: list[type]) -> dict[str, type]:
+    """Tell the sink what the run writes; return the copied channels it wants decoded, with their types."""
+    if sink is None:
+        return {}
+    known = {info.topic: _SCHEMA_BY_NAME[info.schema_name] for info in copied
+             if info.schema_name in _SCHEMA_BY_NAME and info.message_encoding == codec.MESSAGE_ENCODING}
+    produced = {p.topic: p.schema for cls in ordered for p in cls.outputs}
+    produced.update({timing_topic(cls.name): StageTiming for cls in ordered})
+    wanted = sink.open({**known, **produced})
+    return {t: known[t] for t in sorted(wanted) if t in known}
+
+
+def _decode(parent: Recording, schema: type, decoder: Callable[[bytes], Any], m: RawMessage) -> Any:
+    try:
+        return codec.from_proto(schema, decoder(m.data))
+    except codec.CodecError as exc:
+        raise PipelineError(f"{parent.path}: {m.topic} at frame {m.frame}: {exc}") from None
 
 
 def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type], params_of: dict[str, Any],

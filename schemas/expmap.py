@@ -30,6 +30,26 @@ class ExpmapGraph:
     """Frame at which each node was created."""
     link_from: tuple[int, ...] = ()
     link_to: tuple[int, ...] = ()
+    node_template: tuple[int, ...] = ()
+    """Visual template each node was created under (0: none, /vt/match absent)."""
+    node_gc_x: tuple[float, ...] = ()
+    """Decoded grid-cell x (cells) stored with each node (eq. 13); likewise y, z and the HDC yaw, height."""
+    node_gc_y: tuple[float, ...] = ()
+    node_gc_z: tuple[float, ...] = ()
+    node_hdc_yaw: tuple[float, ...] = ()
+    node_hdc_height: tuple[float, ...] = ()
+    link_d_xy: tuple[float, ...] = ()
+    """Pose change of each link (eq. 15, NeuroSLAM's form): horizontal distance, VO units."""
+    link_d_z: tuple[float, ...] = ()
+    """Height change of each link, VO units."""
+    link_heading: tuple[float, ...] = ()
+    """Direction of travel of each link relative to its from-node's yaw, radians."""
+    link_facing: tuple[float, ...] = ()
+    """Yaw change of each link (to-node yaw minus from-node yaw), radians."""
+    loop_closures: int = 0
+    """Times so far an existing node other than the active one was activated (dead reckoning reset to it)."""
+    hash_collisions: int = 0
+    """Times so far a re-entered template had more than one experience below the threshold (nothing done)."""
 
 
 @dataclass(frozen=True)

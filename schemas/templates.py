@@ -36,3 +36,9 @@ class VtMatch:
     gc_z_cells: float = 0.0
     hdc_yaw_cells: float = 0.0
     hdc_height_cells: float = 0.0
+    best_template_id: int = 0
+    """Stored template with the lowest score this frame (0: none scored below the dummy's 10); ``score``
+    and ``shift_*_px`` are its. Equals ``template_id`` on a match; on a creation it is the nearest miss."""
+    stored_valid: bool = False
+    """Whether the stored state came from real cell messages (False for a template created before the
+    cells produced anything, e.g. on the first frame, or in a run without cell stages)."""

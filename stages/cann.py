@@ -123,8 +123,12 @@ def ring_encode(theta, num: int = 37) -> np.ndarray:
     i0 = np.where(over, num - 2, i0)
     frac = np.where(over, 1.0, frac)
     out = np.zeros(w.shape + (num,), dtype=np.float64)
-    np.put_along_axis(out, i0[..., None], (1.0 - frac)[..., None], axis=-1)
-    np.put_along_axis(out, (i0 + 1)[..., None], frac[..., None], axis=-1)
+    # Flat fancy indexing: put_along_axis cost ~25 us a call, most of a learned cell's frame budget.
+    flat = out.reshape(-1, num)
+    rows = np.arange(flat.shape[0])
+    lo = i0.ravel()
+    flat[rows, lo] = (1.0 - frac).ravel()
+    flat[rows, lo + 1] = frac.ravel()
     return out
 
 

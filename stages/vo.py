@@ -37,10 +37,10 @@ class VoState:
     yaw: float = 0.0
 
 
-def decode_gray(image: CompressedImage, frame: int) -> np.ndarray:
+def decode_gray(image: CompressedImage, frame: int, stage: str = "vo") -> np.ndarray:
     gray = cv2.imdecode(np.frombuffer(image.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
     if gray is None:
-        raise StageError(f"stage vo: the {image.format or 'unknown'} image at frame {frame} cannot be decoded")
+        raise StageError(f"stage {stage}: the {image.format or 'unknown'} image at frame {frame} cannot be decoded")
     return gray
 
 

@@ -110,3 +110,199 @@ def test_bad_weights_are_named(kitti_run: Path, tmp_path: Path) -> None:
                          "--set", "hdcn.weights=/nonexistent/w.npz")
     assert code == 1 and "/nonexistent/w.npz not found" in err, err
     assert not (tmp_path / "o.mcap").exists()
+
+
+# --- the neuroslam backend and visual-template matches -------------------------------------------------
+
+
+def _run_neuroslam(kitti_run: Path, out: Path, every: int = 1) -> Path:
+    from pipeline import config
+    from pipeline.runner import run_stages
+    from stages.gcn import GcnStage
+    from stages.hdcn import HdcnStage
+
+    staged = [(HdcnStage, config.build_params(HdcnStage.Params, "hdcn",
+                                              {"backend": "neuroslam", "activity_every": str(every)})),
+              (GcnStage, config.build_params(GcnStage.Params, "gcn",
+                                             {"backend": "neuroslam", "activity_every": str(every)}))]
+    run_stages(Recording(kitti_run), out, staged, command="test")
+    return out
+
+
+@pytest.fixture(scope="module")
+def neuroslam_runs(kitti_run: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    base = tmp_path_factory.mktemp("neuroslam")
+    return _run_neuroslam(kitti_run, base / "a.mcap"), _run_neuroslam(kitti_run, base / "b.mcap")
+
+
+def test_neuroslam_runs_are_byte_identical(neuroslam_runs: tuple[Path, Path]) -> None:
+    from helpers import channel_payloads
+
+    a, b = (channel_payloads(p) for p in neuroslam_runs)
+    for topic in ("/hdcn/state", "/gcn/state"):
+        assert len(a[topic]) == 160 and a[topic] == b[topic], topic
+
+
+def test_neuroslam_messages_carry_cells_and_provenance(neuroslam_runs: tuple[Path, Path]) -> None:
+    hd = _states(neuroslam_runs[0], "/hdcn/state", HdcState)
+    gc = _states(neuroslam_runs[0], "/gcn/state", GcState)
+    assert {s.backend for s in hd} == {"neuroslam"} == {s.backend for s in gc}
+    for s in (hd[0], hd[-1]):
+        sheet = np.array(s.sheet).reshape(s.sheet_shape)
+        assert s.sheet_shape == (36, 36) and sheet.sum() == pytest.approx(1.0) and sheet.min() >= 0
+        peak = np.unravel_index(int(sheet.argmax()), sheet.shape)
+        assert abs((s.yaw_cells - peak[0] + 18) % 36 - 18) < 1.0  # yaw-major: the decode is near the peak
+        assert 0 <= s.yaw_cells < 36 and s.yaw_rad == pytest.approx(
+            (s.yaw_cells * 2 * np.pi / 36 + np.pi) % (2 * np.pi) - np.pi)
+    for s in (gc[0], gc[-1]):
+        assert s.cube_shape == (36, 36, 36) and len(s.active_index) == len(s.active_value) > 50
+        cube = np.zeros(36**3)
+        cube[list(s.active_index)] = s.active_value
+        cube = cube.reshape(s.cube_shape)
+        assert cube.sum() == pytest.approx(1.0, abs=1e-6) and min(s.active_value) > 0
+        x, y, z = np.unravel_index(int(cube.argmax()), cube.shape)  # flat index is x*1296 + y*36 + z
+        assert abs((s.x_cells - x + 18) % 36 - 18) < 1.0 and abs((s.y_cells - y + 18) % 36 - 18) < 1.0
+    md = Recording(neuroslam_runs[0]).metadata
+    for stage in ("hdcn", "gcn"):
+        assert md[f"pipeline.stage.{stage}"]["backend"] == "neuroslam"
+        assert md[f"pipeline.stage.{stage}"]["version"] == "2"
+
+
+def test_neuroslam_stages_run_the_matlab_attractors_on_the_vo(neuroslam_runs: tuple[Path, Path],
+                                                              kitti_run: Path) -> None:
+    """The stages are the maths of stages/neuroslam_cells.py driven as NeuroSLAM's main loop drives it:
+    yaw_rot_v and height_v into the sheet, trans_v along the decoded heading yaw_cells * 2 pi / 36."""
+    from schemas import VoOdometry
+    from stages.neuroslam_cells import CELL_RAD, GridCells3D, YawHeightHdc
+
+    odo = _states(kitti_run, "/vo/odometry", VoOdometry)
+    hd = _states(neuroslam_runs[0], "/hdcn/state", HdcState)
+    gc = _states(neuroslam_runs[0], "/gcn/state", GcState)
+    hdc, cube = YawHeightHdc(), GridCells3D()
+    a, g = hdc.init_state(), cube.init_state()
+    for o, h, c in zip(odo, hd, gc, strict=True):
+        a = hdc.step(a, o.yaw_rot_v_rad, o.height_v)
+        (yaw, height), _ = hdc.decode(a)
+        g = cube.step(g, o.trans_v, yaw * CELL_RAD, o.height_v)
+        assert (h.yaw_cells, h.height_cells) == (yaw, height)
+        assert (c.x_cells, c.y_cells, c.z_cells) == tuple(cube.decode(g)[0]) and c.heading_rad == yaw * CELL_RAD
+    # The drive turns through ~75 degrees and back, and the grid cells travel far: the run is not trivial.
+    assert max(s.yaw_cells for s in hd) > 7 and np.ptp([s.y_cells for s in gc]) > 10
+
+
+def _frame(i: int, trans_v: float = 0.0, yaw_v: float = 0.0, match: object | None = None):
+    from pipeline.stage import FrameInputs
+    from schemas import VoOdometry
+
+    messages: dict[str, object] = {"/vo/odometry": VoOdometry(frame=i, trans_v=trans_v, yaw_rot_v_rad=yaw_v)}
+    if match is not None:
+        messages["/vt/match"] = match
+    return FrameInputs(i, i * 1000, messages, "test")
+
+
+def _match(inject: bool = True, **stored: float):
+    from schemas import VtMatch
+
+    return VtMatch(stored_valid=True, template_id=3, inject=inject, energy=0.0939 if inject else 0.0, decay=0.5,
+                   **stored)
+
+
+def test_neuroslam_backends_inject_the_templates_energy() -> None:
+    """Section c/d step 1: the match's energy lands at the stored cell (MATLAB rounding) before excitation."""
+    from stages.gcn import GcnParams, GcnStage
+    from stages.hdcn import HdcnParams, HdcnStage
+    from stages.neuroslam_cells import GridCells3D, YawHeightHdc
+
+    m = _match(hdc_yaw_cells=2.5, hdc_height_cells=35.2, gc_x_cells=15.5, gc_y_cells=19.49, gc_z_cells=17.0)
+    stage = HdcnStage()
+    for params, expect_inject in ((HdcnParams(backend="neuroslam"), True),
+                                  (HdcnParams(backend="neuroslam", vt_inject=False), False)):
+        ctx = stage.setup(params)
+        st, _ = stage.step(ctx, stage.init(ctx), _frame(0, yaw_v=0.01, match=m))
+        sheet = YawHeightHdc().init_state()
+        if expect_inject:
+            sheet[3, 35] += 0.0939  # round half away from zero: 2.5 -> 3
+        np.testing.assert_array_equal(st.cells, YawHeightHdc().step(sheet, 0.01, 0.0))
+    ctx = stage.setup(HdcnParams(backend="neuroslam"))
+    st, _ = stage.step(ctx, stage.init(ctx), _frame(0, match=_match(inject=False, hdc_yaw_cells=9.0)))
+    np.testing.assert_array_equal(st.cells, YawHeightHdc().step(YawHeightHdc().init_state(), 0.0, 0.0))
+    gstage = GcnStage()
+    ctx = gstage.setup(GcnParams(backend="neuroslam"))
+    st, out = gstage.step(ctx, gstage.init(ctx), _frame(0, trans_v=0.3, match=m))
+    cube = GridCells3D().init_state()
+    cube[16, 19, 17] += 0.0939
+    np.testing.assert_array_equal(st.cells, GridCells3D().step(cube, 0.3, 0.0, 0.0))
+    assert out["/gcn/state"].heading_rad == 0.0  # no /hdcn/state: the VO's integrated yaw
+
+
+@pytest.mark.parametrize("backend", ["ann", "cann"])
+def test_learned_hdcn_is_pulled_toward_the_templates_state(backend: str) -> None:
+    """The learned backends' correction: stored - decoded = delta cells shifts the integrated input by
+    vt_gain * delta * exp(-delta^2 / (2 sigma^2)) per injecting frame, so the decoded yaw converges on a close
+    stored state and hardly notices a far one (a likely false match)."""
+    from stages import learned_cells as lc
+    from stages.hdcn import HdcnParams, HdcnStage
+
+    stage = HdcnStage()
+    ctx = stage.setup(HdcnParams(backend=backend))
+
+    def settle() -> tuple[object, HdcState]:
+        st, out = stage.init(ctx), None
+        for i in range(20):
+            st, out = stage.step(ctx, st, _frame(i))
+        return st, out["/hdcn/state"]
+
+    def pull(offset: float, frames: int) -> tuple[list[float], HdcState, HdcState]:
+        st, first = settle()
+        stored = (first.yaw_cells + offset) % 36
+        dists, msg0 = [], None
+        for i in range(20, 20 + frames):
+            st, out = stage.step(ctx, st, _frame(i, match=_match(hdc_yaw_cells=stored,
+                                                                  hdc_height_cells=first.height_cells)))
+            msg = out["/hdcn/state"]
+            msg0 = msg0 or msg
+            dists.append(abs((stored - msg.yaw_cells + 18) % 36 - 18))
+        return dists, first, msg0
+
+    dists, first, msg0 = pull(2.0, 40)
+    shift = lc.vt_pull((first.yaw_cells + 2.0) % 36, first.yaw_cells, 0.2, 3.0)
+    assert shift == pytest.approx(0.2 * 2.0 * np.exp(-4 / 18))
+    assert msg0.yaw_input_rad == pytest.approx(first.yaw_input_rad + shift * 2 * np.pi / 36, abs=1e-12)
+    assert dists[-1] < 0.2 * dists[0] and dists[-1] < 0.3
+    far, _, _ = pull(15.0, 40)
+    assert abs(far[-1] - far[0]) < 0.01  # exp(-15^2 / 18): a far template barely pulls
+    st, settled = settle()
+    st, out = stage.step(ctx, st, _frame(20, match=_match(inject=False, hdc_yaw_cells=(settled.yaw_cells + 2) % 36)))
+    assert out["/hdcn/state"].yaw_input_rad == settled.yaw_input_rad  # a template that does not inject
+
+
+def test_learned_gcn_is_pulled_toward_the_templates_state() -> None:
+    from stages.gcn import GcnParams, GcnStage
+
+    stage = GcnStage()
+    ctx = stage.setup(GcnParams(backend="ann"))
+    st = stage.init(ctx)
+    for i in range(20):
+        st, out = stage.step(ctx, st, _frame(i))
+    start = out["/gcn/state"]
+    target = np.array([start.x_cells + 2.0, start.y_cells - 1.5, start.z_cells + 1.0]) % 36
+    m = _match(gc_x_cells=target[0], gc_y_cells=target[1], gc_z_cells=target[2])
+    gaps = []
+    for i in range(20, 60):
+        st, out = stage.step(ctx, st, _frame(i, match=m))
+        s = out["/gcn/state"]
+        gaps.append(np.abs((target - [s.x_cells, s.y_cells, s.z_cells] + 18) % 36 - 18))
+    assert np.all(gaps[-1] < 0.2 * gaps[0]) and gaps[-1].max() < 0.3
+
+
+def test_neuroslam_parameters_are_checked() -> None:
+    from pipeline import config
+    from stages.gcn import GcnStage
+    from stages.hdcn import HdcnStage
+
+    with pytest.raises(config.ConfigError, match="cells_per_ring must be 36 for backend neuroslam"):
+        config.build_params(HdcnStage.Params, "hdcn", {"backend": "neuroslam", "cells_per_ring": "37"})
+    with pytest.raises(config.ConfigError, match="vt_gain must be in"):
+        config.build_params(GcnStage.Params, "gcn", {"vt_gain": "1.5"})
+    with pytest.raises(config.ConfigError, match="vt_sigma_cells must be positive"):
+        config.build_params(GcnStage.Params, "gcn", {"vt_sigma_cells": "0"})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -214,7 +215,50 @@ def test_empty_folder(tmp_path: Path) -> None:
 
 def test_no_timestamps_suggests_fps_or_times(tmp_path: Path) -> None:
     write_folder(tmp_path / "i", ["a.png", "b.png"])
-    _refused(["ingest", str(tmp_path / "i"), "-o", str(tmp_path / "o.mcap")], "--fps.*--times", tmp_path / "o.mcap")
+    folder = re.escape(str(tmp_path / "i"))
+    _refused(["ingest", str(tmp_path / "i"), "-o", str(tmp_path / "o.mcap")],
+             rf"^error: {folder}: 2 images but no timestamps: pass --fps RATE .* or --times FILE", tmp_path / "o.mcap")
+
+
+def test_frame_numbered_names_are_not_taken_for_seconds(tmp_path: Path) -> None:
+    """KITTI's 000000.png ... read as seconds would silently make a 1 Hz recording."""
+    write_folder(tmp_path / "i", ["000000.png", "000001.png", "000002.png"])
+    folder = re.escape(str(tmp_path / "i"))
+    _refused(["ingest", str(tmp_path / "i"), "-o", str(tmp_path / "o.mcap")],
+             rf"{folder}: 3 images named by whole numbers \(000000\.png \.\. 000002\.png\), frame numbers rather "
+             rf"than times in seconds .*: pass --fps RATE .* or --times FILE", tmp_path / "o.mcap")
+    code, _out, err = _cli("ingest", str(tmp_path / "i"), "--fps", "10", "-o", str(tmp_path / "o.mcap"))
+    assert code == 0, err
+    assert [i.timestamp for i in _images(tmp_path / "o.mcap")] == [0, 100_000_000, 200_000_000]
+
+
+def test_unknown_preset_lists_the_presets(tmp_path: Path) -> None:
+    write_folder(tmp_path / "i", ["a.png", "b.png"])
+    _refused(["ingest", str(tmp_path / "i"), "--fps", "1", "--preset", "nope", "-o", str(tmp_path / "o.mcap")],
+             r"unknown preset 'nope' \(presets: kitti, neuroslam-qut, synth-carpark, synth-corridor, synth-figure8, "
+             r"tum; `pipeline presets` describes them; "
+             r"or give the path of a \.toml file\)", tmp_path / "o.mcap")
+    _refused(["ingest", str(tmp_path / "i"), "--fps", "1", "--preset", "mine.toml", "-o", str(tmp_path / "o.mcap")],
+             r"preset file mine\.toml does not exist \(or give a preset name: kitti, neuroslam-qut, synth-carpark, "
+             r"synth-corridor, synth-figure8, tum\)",
+             tmp_path / "o.mcap")
+    rec = tmp_path / "r.mcap"
+    assert _cli("ingest", str(tmp_path / "i"), "--fps", "1", "-o", str(rec))[0] == 0
+    _refused(["run", str(rec), "--stages", "vo", "--preset", "nope", "-o", str(tmp_path / "run.mcap")],
+             r"unknown preset 'nope' \(presets: kitti, neuroslam-qut, .*tum;", tmp_path / "run.mcap")
+
+
+def test_train_without_torch_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` now raises ImportError
+    monkeypatch.delitem(sys.modules, "pipeline.training", raising=False)
+    import pipeline
+
+    # `from pipeline import training` finds the package attribute a previous import left behind.
+    monkeypatch.delattr(pipeline, "training", raising=False)
+    _refused(["train", "hdcn", "--epochs", "1", "--sequences", "1", "-o", str(tmp_path / "w.npz")],
+             r"training needs the train extra: pip install -e '\.\[train\]'", tmp_path / "w.npz")
 
 
 def test_corrupt_image_named_and_skip_bad(tmp_path: Path) -> None:

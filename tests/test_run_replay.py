@@ -91,7 +91,8 @@ def test_set_errors(kitti_rec: Path, tmp_path: Path) -> None:
              r"vo\.fov_deg: expected a number, got 'wide'")
     _refused(["run", str(kitti_rec), "-o", out, "--set", "vo.shift_match_hori=2.5"], r"expected an integer")
     _refused(["run", str(kitti_rec), "-o", out, "--set", "fov_deg"], r"expected STAGE\.PARAM=VALUE")
-    _refused(["run", str(kitti_rec), "-o", out, "--stages", "nope"], r"unknown stage 'nope' \(stages: gcn, hdcn, vo\)")
+    _refused(["run", str(kitti_rec), "-o", out, "--stages", "nope"],
+             r"unknown stage 'nope' \(stages: expmap, gcn, hdcn, vo, vt\)")
     _refused(["run", str(kitti_rec), "-o", out, "--preset", "nope"], r"unknown preset 'nope' \(presets: .*kitti")
     assert not Path(out).exists()
 

@@ -1,11 +1,140 @@
-"""Placeholder for the `demo` command (being written)."""
+"""``pipeline demo``: the whole system on a synthetic carpark, in one command and about a minute.
+
+Synthesize the carpark route (two decks joined by ramps, loops that revisit places), ingest it, run
+the visual odometry once, then the rest of the system twice from the same odometry, with the learned
+cells and with NeuroSLAM's CANNs (two processes, one per core), evaluate both against the ground truth,
+and write everything a user wants to look at into one folder: the recordings, a side-by-side ``.rrd``,
+the trajectory plot and the metrics table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
 
 import click
 
 from pipeline.errors import PipelineError
 
+ROUTE = "carpark"
+PRESET = "synth-carpark"
+SYSTEMS: dict[str, str] = {"learned": "ann", "neuroslam": "neuroslam"}
+"""Demo run name -> backend of both hdcn and gcn."""
+CELL_STAGES = ("vt", "hdcn", "gcn", "expmap")
+
+
+def _run(parent: Path, out: Path, names: list[str], sets: tuple[str, ...], command: str) -> tuple[str, float, int]:
+    """One ``pipeline run`` (module level, so a worker process can run it)."""
+    from pipeline.cli import _cv_one_thread, _resolve_params
+    from pipeline.recording import Recording
+    from pipeline.runner import run_stages
+
+    _cv_one_thread()
+    result = run_stages(Recording(parent), out, _resolve_params(names, PRESET, sets), command=command, force=True)
+    return str(result.path), result.wall_s, result.frames
+
+
+def _say(text: str) -> None:
+    click.echo(text, err=True)
+
 
 @click.command("demo")
-def command() -> None:
-    """(not yet available)"""
-    raise PipelineError("not yet implemented")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=Path("recordings/demo"), show_default=True,
+              help="Folder for the world, recordings, .rrd, plot and metrics.")
+@click.option("--frames", type=int, default=None, help="Frames of the carpark route [default: the whole route].")
+@click.option("--seed", type=int, default=1, show_default=True, help="Textures and noise of the synthetic world.")
+@click.option("--jobs", type=click.IntRange(1, 2), default=2, show_default=True,
+              help="Processes for the two systems (one per core).")
+@click.option("--viz", "viz_text", metavar="spawn|none", default=None,
+              help="Open the viewer on the result [default: spawn on a terminal with a display, else none]. "
+                   "demo.rrd is written either way.")
+@click.option("--force", is_flag=True, help="Replace an earlier demo in the folder.")
+def command(output: Path, frames: int | None, seed: int, jobs: int, viz_text: str | None, force: bool) -> None:
+    """Synthesize a carpark, run the learned system and NeuroSLAM's on it, evaluate, write recordings/demo."""
+    from pipeline.cli import _command_line, _cv_one_thread
+    from pipeline.commands import evaluate
+    from pipeline.ingest import IngestOptions, ingest
+    from pipeline.synth import make_sequence
+    from pipeline.synth.writer import write_sequence
+    from pipeline.viz import default_spec, parse_viz, view_recordings
+
+    started = time.perf_counter()
+    command_line = _command_line()
+    if output.exists() and any(output.iterdir()) and not force:
+        raise PipelineError(f"{output} holds an earlier demo; pass --force to replace it")
+    spec = parse_viz(viz_text) if viz_text else default_spec()
+    if any(t.kind not in ("spawn", "none") for t in spec.targets):
+        raise PipelineError("demo --viz takes spawn or none (demo.rrd is always written)")
+    output.mkdir(parents=True, exist_ok=True)
+    _cv_one_thread()
+
+    world = output / "world"
+    if world.exists():
+        shutil.rmtree(world)
+    seq = make_sequence(ROUTE, frames, seed)
+    w = write_sequence(seq, world, command=command_line)
+    _say(f"[1/5] synthesized {w.frames} frames of the {ROUTE} route in {w.wall_s:.1f} s -> {world}")
+
+    rec = output / f"{ROUTE}.mcap"
+    ingest(world, rec, IngestOptions(times=world / "times.txt", gt=world / "groundtruth_tum.txt", gt_format="tum"),
+           force=True, command=command_line)
+    vo_rec = output / f"{ROUTE}-vo.mcap"
+    _path, vo_s, n = _run(rec, vo_rec, ["vo"], (), command_line)
+    _say(f"[2/5] ingested and ran the visual odometry ({n} frames, {vo_s:.1f} s)")
+
+    runs = {name: output / f"{name}.mcap" for name in SYSTEMS}
+    t0 = time.perf_counter()
+    jobs_args = [(vo_rec, runs[name], list(CELL_STAGES), (f"hdcn.backend={b}", f"gcn.backend={b}"), command_line)
+                 for name, b in SYSTEMS.items()]
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            done = list(pool.map(_run, *zip(*jobs_args, strict=True)))
+    else:
+        done = [_run(*a) for a in jobs_args]
+    walls = ", ".join(f"{name} {wall:.1f} s" for name, (_p, wall, _n) in zip(SYSTEMS, done, strict=True))
+    _say(f"[3/5] ran vt,hdcn,gcn,expmap with the learned cells and with NeuroSLAM's CANNs "
+         f"({walls}; {time.perf_counter() - t0:.1f} s wall)")
+
+    _say("[4/5] evaluated against the ground truth:")
+    metrics, plot = output / "metrics.json", output / "trajectories.png"
+    ctx = click.get_current_context()
+    ctx.invoke(evaluate.command, runs=tuple(runs.values()), json_path=metrics, plot_path=plot, force=True)
+    _write_table(output / "metrics.md", json.loads(metrics.read_text()))
+
+    rrd = output / "demo.rrd"
+    viz = parse_viz(f"save={rrd}" + (",spawn" if any(t.kind == "spawn" for t in spec.targets) else ""))
+    view_recordings(list(runs.values()), viz, warn=lambda m: _say(f"warning: {m}"), force=True)
+    _say(f"[5/5] wrote {rrd} (open it with `rerun {rrd}`)")
+    listing = ", ".join(sorted(_listing(output)))
+    click.echo(f"demo done in {time.perf_counter() - started:.0f} s: {output}/ holds {listing}")
+
+
+def _listing(folder: Path) -> list[str]:
+    return [p.name + ("/" if p.is_dir() else "") for p in folder.iterdir() if not p.name.startswith(".")]
+
+
+def _write_table(path: Path, rows: list[dict[str, Any]]) -> None:
+    """The metrics as a Markdown table (the README's results table is made from it)."""
+    cols = [("run", "run"), ("trajectory", "trajectory"), ("frames", "frames"), ("time_cost_s", "time (s)"),
+            ("path_length_m", "path (m)"), ("mae_m", "MAE (m)"), ("mae_pct", "MAE %"), ("rmse_m", "RMSE (m)"),
+            ("rmse_pct", "RMSE %"), ("mte_m", "MTE (m)"), ("mte_pct", "MTE %"), ("ate_rmse_m", "ATE (m)"),
+            ("rpe_rmse_m", "RPE (m)")]
+
+    def cell(v: Any) -> str:
+        return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(h for _k, h in cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(cell(r.get(k, "")) for k, _h in cols) + " |" for r in rows]
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(command())

@@ -1,11 +1,279 @@
-"""Placeholder for the `evaluate` command (being written)."""
+"""``pipeline eval``: trajectory accuracy of runs against ground truth (the paper's Table I, plus ATE/RPE).
+
+The numbers are defined in ``pipeline.evaluate``; trajectories are read by ``pipeline.trajectories``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import click
 
 from pipeline.errors import PipelineError
 
+ASSOCIATIONS = ("auto", "frame", "time")
+TRAJECTORY_KINDS = ("vo", "expmap")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the table: one trajectory of one run, evaluated."""
+
+    run: str
+    recording: str
+    trajectory: str
+    topic: str
+    backends: dict[str, str]
+    groundtruth: str
+    align: str
+    associate: str
+    frames: int
+    matched: int
+    time_cost_s: float | None
+    path_length_m: float
+    mae_m: float
+    rmse_m: float
+    mte_m: float
+    ate_rmse_m: float
+    rpe_rmse_m: float
+    scale: float
+
+    def percent(self, value: float) -> float:
+        return 100.0 * value / self.path_length_m if self.path_length_m > 0 else math.nan
+
+    def as_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "run": self.run, "recording": self.recording, "trajectory": self.trajectory, "topic": self.topic,
+            "backends": self.backends, "groundtruth": self.groundtruth, "align": self.align,
+            "associate": self.associate, "frames": self.frames, "matched": self.matched,
+            "time_cost_s": self.time_cost_s, "path_length_m": self.path_length_m,
+            "mae_m": self.mae_m, "rmse_m": self.rmse_m, "mte_m": self.mte_m,
+            "mae_pct": self.percent(self.mae_m), "rmse_pct": self.percent(self.rmse_m),
+            "mte_pct": self.percent(self.mte_m), "ate_rmse_m": self.ate_rmse_m, "rpe_rmse_m": self.rpe_rmse_m,
+            "scale": self.scale,
+        }
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+
+
+def _unique_stems(paths: tuple[Path, ...]) -> list[str]:
+    seen: dict[str, int] = {}
+    out = []
+    for p in paths:
+        stem = p.stem or p.name
+        seen[stem] = seen.get(stem, 0) + 1
+        out.append(stem if seen[stem] == 1 else f"{stem}-{seen[stem]}")
+    return out
+
+
+def _span(poses: Any, by_frame: bool) -> str:
+    if by_frame:
+        frames = poses.frames[poses.frames >= 0]
+        return f"frames {int(frames.min())}..{int(frames.max())}" if frames.size else "no frame indices"
+    return f"{poses.times_ns[0] / 1e9:.3f}..{poses.times_ns[-1] / 1e9:.3f} s"
+
+
+def _check_options(gt: Path | None, gt_format: str | None, gt_times: Path | None, max_diff: float,
+                   outputs: list[tuple[str, Path | None]], export_tum: Path | None, plot_path: Path | None,
+                   force: bool) -> None:
+    from pipeline.recording import check_output
+
+    if gt is None and (gt_format or gt_times):
+        raise PipelineError(f"{'--gt-format' if gt_format else '--gt-times'} needs --gt FILE")
+    if gt is not None and gt_format is None:
+        raise PipelineError(f"--gt {gt}: say which format it is with --gt-format tum|kitti")
+    if gt_times is not None and gt_format != "kitti":
+        raise PipelineError("--gt-times is for KITTI ground truth; TUM lines carry their own times")
+    if not (math.isfinite(max_diff) and max_diff > 0):
+        raise PipelineError(f"--max-diff must be a positive number of seconds, got {max_diff}")
+    for option, path in outputs:
+        if path is not None:
+            try:
+                check_output(path, force)
+            except PipelineError as exc:
+                raise PipelineError(f"{option}: {exc}") from None
+    if plot_path is not None:
+        from pipeline.plot import check_plot_path
+
+        check_plot_path(plot_path)
+    if export_tum is not None and export_tum.exists() and not export_tum.is_dir():
+        raise PipelineError(f"--export-tum {export_tum}: exists and is not a folder")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
 
 @click.command("eval")
-def command() -> None:
-    """(not yet available)"""
-    raise PipelineError("not yet implemented")
+@click.argument("runs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--gt", "gt_path", type=click.Path(path_type=Path),
+              help="Ground-truth file [default: each run's /groundtruth/pose].")
+@click.option("--gt-format", type=click.Choice(["tum", "kitti"]), help="Format of --gt.")
+@click.option("--gt-times", type=click.Path(path_type=Path),
+              help="KITTI times.txt for --gt [default: pose k is frame k of the run].")
+@click.option("--gt-axes", type=click.Choice(["auto", "camera", "flu"]), default="auto", show_default=True,
+              help="Body axes of the ground truth: camera optical (KITTI, TUM), or forward-left-up like ours.")
+@click.option("--align", type=click.Choice(["sim3", "se3"]), default="sim3", show_default=True,
+              help="Umeyama alignment of each trajectory: sim3 also fits scale (monocular VO has none).")
+@click.option("--associate", "associate_by", type=click.Choice(ASSOCIATIONS), default="auto", show_default=True,
+              help="Pair poses by frame index or by time [auto: frames when the ground truth is indexed by frame].")
+@click.option("--max-diff", type=float, default=0.01, show_default=True,
+              help="Largest time difference, in seconds, of poses paired by time.")
+@click.option("--export-tum", type=click.Path(path_type=Path), help="Folder to write the trajectories to, "
+              "as TUM files for evo (RUN.groundtruth.tum, RUN.vo.tum, RUN.expmap.tum).")
+@click.option("--plot", "plot_path", type=click.Path(path_type=Path),
+              help="Top-down plot of ground truth and aligned trajectories (.png, .pdf, .svg).")
+@click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write the table as JSON rows.")
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None, gt_times: Path | None,
+            gt_axes: str, align: str, associate_by: str, max_diff: float, export_tum: Path | None,
+            plot_path: Path | None, json_path: Path | None, force: bool) -> None:
+    """Align each run's VO and experience-map trajectories to ground truth; print MAE, RMSE, MTE, ATE, RPE.
+
+    Every trajectory is aligned separately (Umeyama, Sim(3) by default). Columns: frames, time cost
+    (the stages' summed step times), ground-truth path length over the paired poses, MAE, RMSE and
+    maximum trajectory error (MTE) in metres and in % of that length, ATE and RPE (evo's, RPE over
+    one-frame steps), and the alignment's scale.
+    """
+    from pipeline import evaluate as ev
+    from pipeline import trajectories as tj
+    from pipeline.recording import Recording
+
+    _check_options(gt_path, gt_format, gt_times, max_diff,
+                   [("--json", json_path), ("--plot", plot_path)], export_tum, plot_path, force)
+    max_diff_ns = round(max_diff * 1e9)
+    rows: list[Row] = []
+    plotted: list[tuple[int, str, str, Any]] = []  # (run index, kind, label, xyz in the ground truth's frame)
+    exports: list[tuple[str, Any]] = []
+    for index, (path, stem) in enumerate(zip(runs, _unique_stems(runs))):
+        rec = Recording(path)
+        if rec.recovery:
+            click.echo(f"warning: {rec.recovery}", err=True)
+        found = tj.run_trajectories(rec)
+        if gt_path is not None:
+            frame_times = {int(f): int(t) for poses, _ in found.values()
+                           for f, t in zip(poses.frames, poses.times_ns) if f >= 0}
+            assert gt_format is not None
+            gt = tj.file_groundtruth(gt_path, gt_format, times_path=gt_times, frame_times=frame_times, axes=gt_axes)
+        else:
+            gt = tj.recording_groundtruth(rec, gt_axes)
+        by = ("frame" if gt.by_frame else "time") if associate_by == "auto" else associate_by
+        if by == "frame" and not (gt.poses.frames >= 0).any():
+            raise PipelineError(f"--associate frame: {gt.source} has no frame indices; pair by time "
+                                f"(--associate time)")
+        run_backends = tj.backends(rec)
+        described = tj.describe_backends(run_backends)
+        label = f"{stem} ({described})" if described else stem
+        exports.append((f"{stem}.groundtruth.tum", gt.poses))
+        plotted.append((index, "gt", "ground truth", gt.poses.xyz))
+        for kind in TRAJECTORY_KINDS:
+            if kind not in found:
+                continue
+            poses, topic = found[kind]
+            ri, ei = ev.associate(gt.poses, poses, by, max_diff_ns)
+            if len(ri) < ev.MIN_PAIRS:
+                how = "same frame index" if by == "frame" else f"times within --max-diff {max_diff} s"
+                raise PipelineError(
+                    f"{gt.source} ({_span(gt.poses, by == 'frame')}) and {path}:{topic} "
+                    f"({_span(poses, by == 'frame')}) have {len(ri)} poses with the {how}; at least "
+                    f"{ev.MIN_PAIRS} are needed (does this ground truth belong to this run?)")
+            try:
+                result = ev.evaluate_pairs(gt.poses, poses, ri, ei, align)
+            except ValueError as exc:
+                raise PipelineError(f"{path}:{topic}: {exc}") from None
+            cost = tj.stage_time_s(rec, ["vo"] if kind == "vo" else None)
+            rows.append(Row(
+                run=label, recording=str(path), trajectory=kind, topic=topic,
+                backends=run_backends, groundtruth=gt.source, align=align, associate=by, frames=len(poses),
+                matched=result.matched, time_cost_s=cost, path_length_m=result.path_length, mae_m=result.mae,
+                rmse_m=result.rmse, mte_m=result.mte, ate_rmse_m=result.ate_rmse, rpe_rmse_m=result.rpe_rmse,
+                scale=result.alignment.scale))
+            exports.append((f"{stem}.{kind}.tum", poses))
+            plotted.append((index, kind, label, result.alignment.apply_points(poses.xyz)))
+
+    _print_table(rows, align, max_diff)
+    if align == "se3":
+        click.echo("note: --align se3 keeps each estimate's own units (VO's trans_v has no metric scale), "
+                   "so its errors are in those units, not metres", err=True)
+    if json_path is not None:
+        _atomic_write(json_path, json.dumps([r.as_json() for r in rows], indent=2, allow_nan=False) + "\n")
+        click.echo(f"wrote {json_path}: {len(rows)} rows", err=True)
+    if export_tum is not None:
+        _export(export_tum, exports, force)
+    if plot_path is not None:
+        _plot(plot_path, plotted, align)
+
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    if value is None or not math.isfinite(value):
+        return "--"
+    return f"{value:.{digits}f}"
+
+
+def _print_table(rows: list[Row], align: str, max_diff: float) -> None:
+    sources = sorted({r.groundtruth for r in rows})
+    how = sorted({"frame index" if r.associate == "frame" else f"time (within {max_diff} s)" for r in rows})
+    click.echo(f"ground truth: {'; '.join(sources)}")
+    click.echo(f"alignment: {'Sim(3)' if align == 'sim3' else 'SE(3)'} Umeyama, each trajectory on its own; "
+               f"poses paired by {', '.join(how)}")
+    header = ["run", "trajectory", "frames", "matched", "time_s", "path_m", "MAE_m", "MAE_%", "RMSE_m", "RMSE_%",
+              "MTE_m", "MTE_%", "ATE_m", "RPE_m", "scale"]
+    table = [header]
+    for r in rows:
+        table.append([r.run, r.trajectory, str(r.frames), str(r.matched), _fmt(r.time_cost_s), _fmt(r.path_length_m),
+                      _fmt(r.mae_m), _fmt(r.percent(r.mae_m), 2), _fmt(r.rmse_m), _fmt(r.percent(r.rmse_m), 2),
+                      _fmt(r.mte_m), _fmt(r.percent(r.mte_m), 2), _fmt(r.ate_rmse_m), _fmt(r.rpe_rmse_m),
+                      _fmt(r.scale, 4)])
+    widths = [max(len(line[i]) for line in table) for i in range(len(header))]
+    for line in table:
+        cells = [line[0].ljust(widths[0]), line[1].ljust(widths[1])]
+        cells += [cell.rjust(w) for cell, w in zip(line[2:], widths[2:])]
+        click.echo("  ".join(cells).rstrip())
+
+
+def _export(folder: Path, exports: list[tuple[str, Any]], force: bool) -> None:
+    from pipeline.recording import check_output
+    from pipeline.trajectories import write_tum
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, _poses in exports:
+        try:
+            check_output(folder / name, force)
+        except PipelineError as exc:
+            raise PipelineError(f"--export-tum: {exc}") from None
+    for name, poses in exports:
+        target = folder / name
+        tmp = target.with_name(target.name + ".partial")
+        with open(tmp, "w") as f:
+            write_tum(f, poses)
+        os.replace(tmp, target)
+    click.echo(f"wrote {len(exports)} TUM trajectories to {folder} (evo: evo_ape tum RUN.groundtruth.tum "
+               f"RUN.vo.tum -as)", err=True)
+
+
+def _plot(path: Path, plotted: list[tuple[int, str, str, Any]], align: str) -> None:
+    import numpy as np
+
+    from pipeline.plot import Curve, plot_topdown
+
+    curves: list[Curve] = []
+    for index, kind, label, xyz in plotted:
+        same = [c for c in curves if c.kind == kind and c.xyz.shape == xyz.shape and np.array_equal(c.xyz, xyz)]
+        if same:  # runs of one parent share their ground truth and VO: draw each once
+            if kind != "gt":
+                curves[curves.index(same[0])] = Curve(f"{same[0].label}, {label}", same[0].xyz, kind, same[0].group)
+            continue
+        name = label if kind == "gt" else f"{'VO' if kind == 'vo' else 'experience map'} {label}"
+        if kind == "gt" and any(c.kind == "gt" for c in curves):
+            name = f"ground truth {index + 1}"
+        curves.append(Curve(name, np.asarray(xyz), kind, index))
+    plane = plot_topdown(path, curves, "top-down view in the ground-truth frame; "
+                         f"{'Sim(3)' if align == 'sim3' else 'SE(3)'} Umeyama alignment per trajectory")
+    click.echo(f"wrote {path} ({plane[0]}-{plane[1]} plane)", err=True)

@@ -1,0 +1,351 @@
+"""Trajectory accuracy against ground truth: association, Umeyama alignment, error statistics.
+
+Pure numpy: arrays in, numbers out (reading recordings is ``pipeline.trajectories``, the command is
+``pipeline.commands.evaluate``). The conventions follow evo 1.38 (``evo_ape``/``evo_rpe`` with ``-a``,
+``-as``, ``--t_max_diff``), so that evo run on the trajectories ``pipeline eval --export-tum`` writes
+gives the same ATE and RPE.
+
+Definitions
+-----------
+An estimate is a list of poses ``(t_i, p_i, R_i)`` (time, position, orientation); the ground truth
+likewise ``(t_i, g_i, Q_i)``, in metres.
+
+1. Association. Poses are paired by frame index when both come from the same recording, else by
+   time: every pose of the shorter list takes the nearest-in-time pose of the longer one if they are at
+   most ``max_diff`` apart (evo's rule, default 10 ms). The n pairs are renumbered ``i = 1..n`` in time
+   order; at least 3 are needed.
+2. Alignment. Umeyama's closed form gives the similarity ``(s, R, t)`` minimising
+   ``sum_i ||g_i - (s R p_i + t)||^2`` over the pairs (Sim(3), the default because monocular VO has no
+   metric scale), or the rigid motion with ``s = 1`` (SE(3)). Every trajectory gets its own alignment:
+   a run's VO and its experience map are each aligned to the ground truth separately. The aligned
+   estimate is ``p'_i = s R p_i + t``, ``R'_i = R R_i``.
+3. Per-pose translational error ``e_i = ||p'_i - g_i||`` (metres).
+   - MAE  = (1/n) sum_i e_i                (mean absolute trajectory error)
+   - RMSE = sqrt((1/n) sum_i e_i^2)
+   - MTE  = max_i e_i                      (maximum trajectory error)
+   - path length L = sum_{i<n} ||g_{i+1} - g_i||, the ground truth's length over the associated poses;
+     each of MAE, RMSE and MTE is also given as 100 * value / L (percent of the path length).
+4. ATE = evo's APE, translation part, RMSE, under the same alignment. It is the same number as RMSE
+   (evo's APE translation error is ``e_i``); both are reported because the paper names one and evo the
+   other.
+5. RPE = evo's RPE, translation part, RMSE, delta 1 frame, over the consecutive associated pairs
+   ``(i, i+1)``: with ``dG_i = G_i^-1 G_{i+1}`` and ``dP_i = P'_i^-1 P'_{i+1}`` (SE(3) poses, the
+   estimate aligned as in 2, so scale-corrected under Sim(3)), ``E_i = dG_i^-1 dP_i`` and
+   ``r_i = ||translation(E_i)|| = ||s R_i^T (p_{i+1} - p_i) - Q_i^T (g_{i+1} - g_i)||``;
+   RPE = sqrt((1/(n-1)) sum_i r_i^2). It compares motions in each pose's own body axes, so the ground
+   truth's body axes must be those of the estimate (``reexpress_body`` converts a camera's optical axes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+ALIGNMENTS = ("sim3", "se3")
+MIN_PAIRS = 3
+
+# Body axes of a camera's optical frame (KITTI cam0, TUM RGB-D: x right, y down, z forward) -> the
+# estimate's body axes (NeuroSLAM's odometry frame, x forward, y left, z up). Columns: the x, y, z axes
+# of the forward-left-up body written in optical coordinates (forward = +z, left = -x, up = -y).
+OPTICAL_TO_FLU = np.array([[0.0, -1.0, 0.0],
+                           [0.0, 0.0, -1.0],
+                           [1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class PoseSeries:
+    """Poses in time order: ``times_ns`` (int64), ``frames`` (int64, -1 where unknown), ``xyz`` (N x 3)
+    and ``quat_xyzw`` (N x 4, any norm: orientations are normalised where used, as evo does)."""
+
+    times_ns: np.ndarray
+    frames: np.ndarray
+    xyz: np.ndarray
+    quat_xyzw: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.times_ns)
+        if not (len(self.frames) == n and self.xyz.shape == (n, 3) and self.quat_xyzw.shape == (n, 4)):
+            raise ValueError(f"pose arrays disagree: {n} times, {len(self.frames)} frames, xyz "
+                             f"{self.xyz.shape}, quaternions {self.quat_xyzw.shape}")
+
+    def __len__(self) -> int:
+        return len(self.times_ns)
+
+    def take(self, index: np.ndarray) -> PoseSeries:
+        return PoseSeries(self.times_ns[index], self.frames[index], self.xyz[index], self.quat_xyzw[index])
+
+
+def series(times_ns: np.ndarray, frames: np.ndarray, xyz: np.ndarray, quat_xyzw: np.ndarray) -> PoseSeries:
+    """A PoseSeries with the array types fixed (int64 times and frames, float64 poses)."""
+    return PoseSeries(np.asarray(times_ns, dtype=np.int64), np.asarray(frames, dtype=np.int64),
+                      np.asarray(xyz, dtype=np.float64).reshape(-1, 3),
+                      np.asarray(quat_xyzw, dtype=np.float64).reshape(-1, 4))
+
+
+# --- rotations -------------------------------------------------------------------------------------
+
+def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
+    """N x 3 x 3 rotation matrices of N quaternions (x, y, z, w), normalised first (a zero one is the
+    identity, as in evo)."""
+    q = np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)
+    n = np.einsum("ij,ij->i", q, q)
+    zero = n < np.finfo(np.float64).eps * 4.0
+    q = q * np.sqrt(np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, n)))[:, None]
+    x, y, z, w = q.T
+    out = np.empty((len(q), 3, 3))
+    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    out[:, 0, 1] = 2 * (x * y - z * w)
+    out[:, 0, 2] = 2 * (x * z + y * w)
+    out[:, 1, 0] = 2 * (x * y + z * w)
+    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    out[:, 1, 2] = 2 * (y * z - x * w)
+    out[:, 2, 0] = 2 * (x * z - y * w)
+    out[:, 2, 1] = 2 * (y * z + x * w)
+    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    out[zero] = np.eye(3)
+    return out
+
+
+def quat_multiply(a_xyzw: np.ndarray, b_xyzw: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` (rotation ``a`` after ``b``'s frame change), row-wise, (x, y, z, w)."""
+    a = np.asarray(a_xyzw, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b_xyzw, dtype=np.float64).reshape(-1, 4)
+    ax, ay, az, aw = a.T
+    bx, by, bz, bw = b.T
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=1)
+
+
+def yaw_quaternions(yaw_rad: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) of rotations by ``yaw_rad`` about +z (the experience map's node orientation)."""
+    half = 0.5 * np.asarray(yaw_rad, dtype=np.float64)
+    zeros = np.zeros_like(half)
+    return np.stack([zeros, zeros, np.sin(half), np.cos(half)], axis=1)
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) with w >= 0 of one rotation matrix (Shepperd's largest-pivot method)."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = np.trace(m)
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], 0.25 * s * s]) / s
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k]) * 2
+        q = np.empty(4)
+        q[i] = 0.25 * s
+        q[j] = (m[j, i] + m[i, j]) / s
+        q[k] = (m[k, i] + m[i, k]) / s
+        q[3] = (m[k, j] - m[j, k]) / s
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def reexpress_body(poses: PoseSeries, body: np.ndarray) -> PoseSeries:
+    """The same poses with orientations ``R_i @ body``: positions unchanged, body axes renamed. With
+    ``OPTICAL_TO_FLU`` a camera's ground truth gets the odometry's body axes, which RPE compares."""
+    q_body = matrix_to_quat(body)
+    quat = quat_multiply(poses.quat_xyzw, np.broadcast_to(q_body, poses.quat_xyzw.shape))
+    return PoseSeries(poses.times_ns, poses.frames, poses.xyz, quat)
+
+
+# --- association -----------------------------------------------------------------------------------
+
+def _check_sorted(times: np.ndarray, what: str) -> None:
+    if len(times) > 1 and np.any(np.diff(times) < 0):
+        raise ValueError(f"{what} timestamps do not increase")
+
+
+def associate_by_time(ref_ns: np.ndarray, est_ns: np.ndarray, max_diff_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (into ref, into est) of nearest-in-time poses at most ``max_diff_ns`` apart.
+
+    evo's ``associate_trajectories`` rule, so that evo pairs the same poses: the shorter list (the
+    estimate on a tie) drives; each of its stamps takes the nearest stamp of the longer list, the
+    earlier one on an exact tie; a pose of the longer list may be taken twice.
+    """
+    ref_ns = np.asarray(ref_ns, dtype=np.int64)
+    est_ns = np.asarray(est_ns, dtype=np.int64)
+    _check_sorted(ref_ns, "ground-truth")
+    _check_sorted(est_ns, "estimate")
+    if len(ref_ns) == 0 or len(est_ns) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    est_longer = len(est_ns) > len(ref_ns)
+    short, long = (ref_ns, est_ns) if est_longer else (est_ns, ref_ns)
+    up = np.minimum(np.searchsorted(long, short, side="right"), len(long) - 1)
+    diff_up = long[up] - short
+    has_low = up > 0
+    diff_low = np.where(has_low, short - long[np.maximum(up - 1, 0)], np.iinfo(np.int64).max)
+    in_range = (short >= long[0] - max_diff_ns) & (short <= long[-1] + max_diff_ns)
+    take_up = (diff_up <= max_diff_ns) & (diff_up < diff_low)
+    take_low = ~take_up & (diff_low <= max_diff_ns) & (diff_low <= diff_up)
+    keep = in_range & (take_up | take_low)
+    short_idx = np.flatnonzero(keep)
+    long_idx = np.where(take_up, up, up - 1)[keep]
+    return (short_idx, long_idx) if est_longer else (long_idx, short_idx)
+
+
+def associate_by_frame(ref_frames: np.ndarray, est_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (into ref, into est) of poses with the same frame index, in frame order."""
+    ref_frames = np.asarray(ref_frames, dtype=np.int64)
+    est_frames = np.asarray(est_frames, dtype=np.int64)
+    ref_ok = np.flatnonzero(ref_frames >= 0)
+    est_ok = np.flatnonzero(est_frames >= 0)
+    _common, ri, ei = np.intersect1d(ref_frames[ref_ok], est_frames[est_ok], assume_unique=False,
+                                     return_indices=True)
+    return ref_ok[ri], est_ok[ei]
+
+
+# --- alignment ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x -> scale * rotation @ x + translation``."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: float
+
+    def apply_points(self, xyz: np.ndarray) -> np.ndarray:
+        return self.scale * (np.asarray(xyz) @ self.rotation.T) + self.translation
+
+    def apply_rotations(self, rotations: np.ndarray) -> np.ndarray:
+        return np.einsum("ab,nbc->nac", self.rotation, rotations)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> Similarity:
+    """Least-squares ``(s, R, t)`` with ``dst_i ~ s R src_i + t`` (Umeyama 1991, eq. 40-42), R a proper
+    rotation (the reflection fix of eq. 43); ``s = 1`` unless ``with_scale``."""
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
+        raise ValueError(f"umeyama needs two N x 3 point sets of one shape, got {src.shape} and {dst.shape}")
+    n = len(src)
+    mean_src = src.mean(axis=0)
+    mean_dst = dst.mean(axis=0)
+    a = src - mean_src
+    b = dst - mean_dst
+    var_src = float(np.einsum("ij,ij->", a, a)) / n
+    cov = b.T @ a / n
+    u, d, vt = np.linalg.svd(cov)
+    # A rotation about an axis is undetermined when the points lie on a line (or one point): refuse
+    # like evo does rather than return an arbitrary rotation.
+    if var_src <= 0.0 or d[1] <= max(d[0], 1e-300) * 1e-12:
+        raise ValueError("the estimate's positions are (nearly) collinear or all equal; the alignment "
+                         "rotation is undetermined")
+    sign = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0.0:
+        sign[2] = -1.0
+    rotation = (u * sign) @ vt
+    scale = float(np.dot(d, sign) / var_src) if with_scale else 1.0
+    translation = mean_dst - scale * rotation @ mean_src
+    return Similarity(rotation, translation, scale)
+
+
+# --- errors --------------------------------------------------------------------------------------------
+
+def translation_errors(est_xyz: np.ndarray, ref_xyz: np.ndarray) -> np.ndarray:
+    """``e_i = ||p_i - g_i||`` (the APE translation part)."""
+    return np.linalg.norm(np.asarray(est_xyz) - np.asarray(ref_xyz), axis=1)
+
+
+def rpe_translation_errors(ref_r: np.ndarray, ref_xyz: np.ndarray, est_r: np.ndarray,
+                           est_xyz: np.ndarray) -> np.ndarray:
+    """``r_i = ||translation((G_i^-1 G_{i+1})^-1 (P_i^-1 P_{i+1}))||`` for consecutive poses.
+
+    The outer rotation ``(Q_i^T Q_{i+1})^T`` does not change a norm, so
+    ``r_i = ||R_i^T (p_{i+1} - p_i) - Q_i^T (g_{i+1} - g_i)||``.
+    """
+    d_est = np.einsum("nba,nb->na", est_r[:-1], est_xyz[1:] - est_xyz[:-1])
+    d_ref = np.einsum("nba,nb->na", ref_r[:-1], ref_xyz[1:] - ref_xyz[:-1])
+    return np.linalg.norm(d_est - d_ref, axis=1)
+
+
+def path_length(xyz: np.ndarray) -> float:
+    xyz = np.asarray(xyz)
+    return float(np.sum(np.linalg.norm(xyz[1:] - xyz[:-1], axis=1))) if len(xyz) > 1 else 0.0
+
+
+def rms(values: np.ndarray) -> float:
+    return math.sqrt(float(np.mean(np.square(values)))) if len(values) else math.nan
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One estimate against the ground truth: the pairs, the alignment, the errors (module docstring)."""
+
+    ref_index: np.ndarray
+    est_index: np.ndarray
+    alignment: Similarity
+    ref_xyz: np.ndarray
+    aligned_xyz: np.ndarray
+    errors: np.ndarray
+    rpe_errors: np.ndarray
+    path_length: float
+
+    @property
+    def matched(self) -> int:
+        return len(self.errors)
+
+    @property
+    def mae(self) -> float:
+        return float(np.mean(self.errors))
+
+    @property
+    def rmse(self) -> float:
+        return rms(self.errors)
+
+    @property
+    def mte(self) -> float:
+        return float(np.max(self.errors))
+
+    @property
+    def ate_rmse(self) -> float:
+        """evo's APE translation RMSE: by definition the RMSE above (same alignment, same errors)."""
+        return self.rmse
+
+    @property
+    def rpe_rmse(self) -> float:
+        return rms(self.rpe_errors)
+
+    def percent(self, value: float) -> float:
+        """``value`` as a percentage of the ground-truth path length (NaN for a path of length 0)."""
+        return 100.0 * value / self.path_length if self.path_length > 0 else math.nan
+
+
+def associate(ref: PoseSeries, est: PoseSeries, by: str, max_diff_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    if by == "frame":
+        return associate_by_frame(ref.frames, est.frames)
+    if by == "time":
+        return associate_by_time(ref.times_ns, est.times_ns, max_diff_ns)
+    raise ValueError(f"association must be 'frame' or 'time', got {by!r}")
+
+
+def evaluate_pairs(ref: PoseSeries, est: PoseSeries, ref_index: np.ndarray, est_index: np.ndarray,
+                   align: str) -> Evaluation:
+    """Align the associated estimate poses to the ground truth and measure the errors."""
+    if align not in ALIGNMENTS:
+        raise ValueError(f"alignment must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
+    if len(ref_index) < MIN_PAIRS:
+        raise ValueError(f"only {len(ref_index)} associated poses; at least {MIN_PAIRS} are needed")
+    g = ref.xyz[ref_index]
+    p = est.xyz[est_index]
+    sim = umeyama(p, g, with_scale=align == "sim3")
+    p_aligned = sim.apply_points(p)
+    r_aligned = sim.apply_rotations(quat_to_matrix(est.quat_xyzw[est_index]))
+    q_ref = quat_to_matrix(ref.quat_xyzw[ref_index])
+    return Evaluation(ref_index=ref_index, est_index=est_index, alignment=sim, ref_xyz=g, aligned_xyz=p_aligned,
+                      errors=translation_errors(p_aligned, g),
+                      rpe_errors=rpe_translation_errors(q_ref, g, r_aligned, p_aligned), path_length=path_length(g))
+
+
+def evaluate(ref: PoseSeries, est: PoseSeries, *, align: str = "sim3", by: str = "time",
+             max_diff_ns: int = 10_000_000) -> Evaluation:
+    """Associate, align and measure (the module docstring defines every number)."""
+    ref_index, est_index = associate(ref, est, by, max_diff_ns)
+    return evaluate_pairs(ref, est, ref_index, est_index, align)
