@@ -1,9 +1,9 @@
-# Two entry points a newcomer needs: `make setup` (or any target, which sets up first) and `make test`.
+# Two entry points a newcomer needs: `make demo` (sets up, then runs the one-command demo) and `make test`.
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup test bench lint
+.PHONY: setup test demo bench lint
 
 setup: $(VENV)/.installed
 
@@ -16,8 +16,11 @@ $(VENV)/.installed: pyproject.toml
 test: setup
 	$(BIN)/python -m pytest -q
 
+demo: setup
+	$(BIN)/pipeline demo --force
+
 bench: setup
-	$(BIN)/python benchmarks/vo_speed.py
+	$(BIN)/python benchmarks/system_speed.py
 
 lint: setup
 	$(BIN)/ruff check pipeline stages schemas tests benchmarks

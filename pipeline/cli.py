@@ -269,6 +269,32 @@ def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path
         for f in d.fields:
             click.echo(f"  {f.field:<28} max |delta| {f.max_abs:.6g}  "
                        f"({f.frames_differing}/{f.frames_compared} frames)")
+    _report_trajectory_change(rec, new)
+
+
+def _report_trajectory_change(old: Any, new: Any) -> None:
+    """Where the recording has ground truth: each trajectory's error before and after the replay."""
+    from pipeline.evaluate import evaluate
+    from pipeline.trajectories import recording_groundtruth, run_trajectories
+
+    if "/groundtruth/pose" not in new.channels:
+        return
+    try:
+        gt = recording_groundtruth(new)
+        before, after = run_trajectories(old), run_trajectories(new)
+    except PipelineError:
+        return
+    for name, (poses, _topic) in after.items():
+        if name not in before:
+            continue
+        try:
+            e_old = evaluate(gt.poses, before[name][0], by="frame")
+            e_new = evaluate(gt.poses, poses, by="frame")
+        except ValueError:
+            continue
+        click.echo(f"{name} trajectory error (Sim(3) RMSE against ground truth): {e_old.rmse:.4f} m -> "
+                   f"{e_new.rmse:.4f} m ({e_new.rmse - e_old.rmse:+.4f} m, {e_new.percent(e_new.rmse):.2f}% of "
+                   f"the {e_new.path_length:.1f} m path)")
 
 
 # --- inspect / export / presets -----------------------------------------------------------------

@@ -172,6 +172,36 @@ def test_relaxation_converges_on_a_loop_to_the_least_squares_map(alpha: float) -
     np.testing.assert_allclose(m.pose[eg.YAW, :n], 0.0, atol=1e-12)
 
 
+def test_final_solve_reaches_the_least_squares_fixed_point_of_the_sweeps() -> None:
+    """``solve`` (conjugate gradients) lands where endless eq. 17 sweeps would, in one call."""
+    m = _loop_graph((0.6, -0.4))
+    n, k = m.num_nodes, m.num_links
+    m.geom[eg.FACING, 11] = 0.3  # a yaw closure error too, so the yaw and position solves both matter
+    swept = m.copy()
+    for _ in range(100):
+        eg.relax(swept, 0.5, 100)
+    eg.solve(m)
+    err = eg.link_errors(m.pose[:, :n], m.link_from[:k], m.link_to[:k], m.geom[:, :k])
+    # The fixed point of eq. 17: every node's link errors sum to zero.
+    net = np.stack([np.bincount(m.link_from[:k], e, n) - np.bincount(m.link_to[:k], e, n) for e in err])
+    assert np.abs(net[:2]).max() < 1e-8 and np.abs(net[eg.YAW]).max() < 1e-8
+    # The same map as the converged sweeps, up to the whole map's placement (neither pins a node).
+    for axis in (eg.X, eg.Y, eg.YAW):
+        a, b = m.pose[axis, :n], swept.pose[axis, :n]
+        np.testing.assert_allclose(a - a.mean(), b - b.mean(), atol=1e-6)
+
+
+def test_final_solve_improves_the_square_loop_beyond_the_per_frame_sweeps() -> None:
+    """With ``final_solve`` the relaxed trajectory is closer to the truth than the sweeps alone leave it."""
+    truth, frames = _square_loop()
+    t = truth[:, :2]
+    err = {}
+    for solve in (False, True):
+        traj: Trajectory = _run(frames, final_solve=solve)[1]["/expmap/trajectory"]  # type: ignore[assignment]
+        err[solve] = _aligned_rmse(np.c_[traj.x, traj.y], t)
+    assert err[True] < err[False], err
+
+
 def test_relaxation_spreads_a_yaw_closure_error_evenly() -> None:
     """A ring whose facings sum to 2*pi + 0.3: at the fixed point every link carries -0.3/12 of yaw error."""
     m = eg.new_map(4)
@@ -406,3 +436,20 @@ def test_missing_cell_channels_are_named(kitti_run: Path, kitti_rec: Path, tmp_p
     with pytest.raises(PipelineError, match=r"lacks input channels: /gcn/state \(for expmap\)"):
         run_stages(Recording(kitti_rec), tmp_path / "b.mcap", _staged(VoStage, HdcnStage, ExpmapStage),
                    command="test")
+
+
+def test_replay_reports_the_trajectory_error_change(kitti_map: list[Path], tmp_path: Path) -> None:
+    """`pipeline replay --stage expmap` with a changed parameter prints each trajectory's error against
+    the recording's ground truth before and after (architecture: replay prints what changed)."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    out = tmp_path / "replayed.mcap"
+    result = CliRunner().invoke(main, ["replay", "--stage", "expmap", str(kitti_map[0]), "--set",
+                                       "expmap.threshold=0.5", "-o", str(out), "--viz", "none"])
+    assert result.exit_code == 0, result.output
+    lines = [ln for ln in result.output.splitlines() if "trajectory error" in ln]
+    assert [ln.split()[0] for ln in lines] == ["vo", "expmap"], result.output
+    # kitti07_f160's VO against its ground truth, Sim(3): 3.970 m (the figure `pipeline eval` prints).
+    assert "3.9699 m -> 3.9699 m (+0.0000 m" in lines[0]
