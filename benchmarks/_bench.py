@@ -14,3 +14,17 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+
+def best_of(fn, repeat: int, inner: int = 1) -> float:  # noqa: ANN001
+    """Smallest wall time of one call of ``fn`` (seconds), over ``repeat`` rounds of ``inner`` calls: the
+    host is shared, and the fastest round is the one least disturbed by its neighbours."""
+    import time
+
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / inner)
+    return best

@@ -10,14 +10,13 @@ CANN), the NeuroSLAM Python port's HDC+GC cost from its timing.json, the peak re
 
 from __future__ import annotations
 
-from _bench import SHARED  # first: sets the thread limits before numpy loads
+from _bench import SHARED, best_of  # first: sets the thread limits before numpy loads
 
 import argparse
 import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,15 +27,6 @@ from stages.cellnet import CellNet, load_weights  # noqa: E402
 
 TIMING = SHARED / "reference" / "openneuroslam_kitti07" / "timing.json"
 KITTI = SHARED / "data" / "kitti07_f160"
-
-
-def _best(fn, repeat: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _peak_rss_mb() -> float | None:
@@ -92,10 +82,10 @@ def main(argv: list[str] | None = None) -> int:
         for t in range(steps3):
             u = t3.step(u, pos3[0, t])
 
-    step_us = _best(step_all, 3) / n * 1e6
-    run_fps = n / _best(run_all, 3)
-    t1_us = _best(teacher1d, 3) / n * 1e6
-    t3_ms = _best(teacher3d, 2) / steps3 * 1e3
+    step_us = best_of(step_all, 3) / n * 1e6
+    run_fps = n / best_of(run_all, 3)
+    t1_us = best_of(teacher1d, 3) / n * 1e6
+    t3_ms = best_of(teacher3d, 2) / steps3 * 1e3
     port_ms = json.loads(TIMING.read_text())["path_integration_hdc_plus_gc_ms_per_frame"] if TIMING.is_file() else None
     rss = _peak_rss_mb()
     train_s = {}

@@ -16,11 +16,9 @@ relaxation has real work. Then one frame is timed, best of ``--repeat``:
 
 from __future__ import annotations
 
-import _bench  # noqa: F401  (first: one thread per numeric library before numpy loads)
+from _bench import best_of  # first: one thread per numeric library before numpy loads
 
 import argparse
-import time
-from collections.abc import Callable
 
 import numpy as np
 
@@ -28,15 +26,6 @@ from pipeline.stage import FrameInputs
 from schemas import GcState, HdcState, VoOdometry
 from stages import expmap_graph as eg
 from stages.expmap import ExpmapParams, ExpmapStage, ExpmapState
-
-
-def _best(fn: Callable[[], object], repeat: int) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def build_map(n: int, seed: int = 0) -> eg.ExpMapArrays:
@@ -64,9 +53,9 @@ def build_map(n: int, seed: int = 0) -> eg.ExpMapArrays:
 def measure(n: int, loops: int, repeat: int) -> dict[str, float]:
     m = build_map(n)
     cells = m.cells[:, n - 1].copy()
-    t_score = _best(lambda: eg.scores(m.cells[:, :n], cells, 1.0, 1.0, 36.0), repeat)
+    t_score = best_of(lambda: eg.scores(m.cells[:, :n], cells, 1.0, 1.0, 36.0), repeat)
     work = m.copy()
-    t_relax = _best(lambda: eg.relax(work, 0.5, loops), repeat)
+    t_relax = best_of(lambda: eg.relax(work, 0.5, loops), repeat)
 
     stage = ExpmapStage()
     ctx = stage.setup(ExpmapParams(loops=loops, graph_every=0))
@@ -81,9 +70,9 @@ def measure(n: int, loops: int, repeat: int) -> dict[str, float]:
     def one_step() -> None:
         stage.step(ctx, state, FrameInputs(next(frame), 0, msgs, "expmap"))
 
-    t_step = _best(one_step, repeat)
+    t_step = best_of(one_step, repeat)
     assert state.graph.num_nodes == n, "the benchmark step should re-match the active node"
-    t_snap = _best(lambda: stage._graph(state, 0, 0, final=False), max(1, repeat // 2))
+    t_snap = best_of(lambda: stage._graph(state, 0, 0, final=False), max(1, repeat // 2))
     return {"nodes": n, "links": m.num_links, "score_us": t_score * 1e6, "relax_ms": t_relax * 1e3,
             "ns_per_link_sweep": t_relax * 1e9 / (m.num_links * loops), "step_ms": t_step * 1e3,
             "snapshot_ms": t_snap * 1e3}

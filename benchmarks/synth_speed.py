@@ -9,7 +9,7 @@ shared machine). The target is >= 100 rendered frames/s.
 
 from __future__ import annotations
 
-from _bench import REPO  # first: sets the thread limits before numpy loads
+from _bench import REPO, best_of  # first: sets the thread limits before numpy loads
 
 import argparse
 import tempfile
@@ -23,15 +23,6 @@ from pipeline.synth.world import build_world
 from pipeline.synth.writer import PNG_COMPRESSION, write_sequence
 
 RENDER_TARGET_FPS = 100.0
-
-
-def _best(repeat: int, fn) -> float:  # noqa: ANN001
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         return f">= {RENDER_TARGET_FPS:.0f} {'ok' if fps >= RENDER_TARGET_FPS else 'MISSED'}"
 
     for name in ROUTE_NAMES:
-        t_build = _best(max(1, args.repeat // 2), lambda n=name: build_world(n, 1))
+        t_build = best_of(lambda n=name: build_world(n, 1), max(1, args.repeat // 2))
         rows.append((f"{name}: build the textured world", f"{t_build:.3f}", "s", ""))
         t0 = time.perf_counter()
         seq = make_sequence(name, None, 1)
@@ -61,19 +52,19 @@ def main(argv: list[str] | None = None) -> int:
             spans.append((" (ramp: tilted floor)", range(a, b)))
         for label, span in spans:
             poses = [(seq.pose(i), int(seq.noise_index[i])) for i in span]
-            t = _best(args.repeat, lambda p=poses, r=ren: [r.render(q, k) for q, k in p])
+            t = best_of(lambda p=poses, r=ren: [r.render(q, k) for q, k in p], args.repeat)
             fps = len(poses) / t
             rows.append((f"{name}: render{label}", f"{fps:.0f}", "frames/s", ok(fps)))
         imgs = [ren.render(seq.pose(i), int(seq.noise_index[i])) for i in spans[0][1]]
         params = [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]
-        t_png = _best(args.repeat, lambda im=imgs, pp=params: [cv2.imencode(".png", x, pp) for x in im])
+        t_png = best_of(lambda im=imgs, pp=params: [cv2.imencode(".png", x, pp) for x in im], args.repeat)
         size = sum(cv2.imencode(".png", x, params)[1].size for x in imgs) / len(imgs)
         rows.append((f"{name}: PNG encode (level {PNG_COMPRESSION}, {size / 1e3:.0f} kB/frame)",
                      f"{len(imgs) / t_png:.0f}", "frames/s", ""))
 
     seq = make_sequence("carpark", args.frames, 1)
     with tempfile.TemporaryDirectory() as tmp:
-        t_write = _best(max(1, args.repeat // 2), lambda: write_sequence(seq, Path(tmp) / "out", force=True))
+        t_write = best_of(lambda: write_sequence(seq, Path(tmp) / "out", force=True), max(1, args.repeat // 2))
     rows.append((f"carpark: write_sequence {args.frames} frames (render, encode, files)",
                  f"{args.frames / t_write:.0f}", "frames/s", ""))
 

@@ -19,12 +19,11 @@ section b, "Cost": about 25 ms plus 0.28 ms per template) is printed for it.
 
 from __future__ import annotations
 
-from _bench import SHARED  # first: sets the thread limits before numpy loads
+from _bench import SHARED, best_of  # first: sets the thread limits before numpy loads
 
 import argparse
 import json
 import sys
-import time
 from functools import partial
 from pathlib import Path
 
@@ -37,17 +36,6 @@ DEFAULT_DATA = SHARED / "data" / "kitti07_f160" / "image_0_480x270"
 DEFAULT_TIMING = SHARED / "reference" / "openneuroslam_kitti07" / "timing.json"
 PORT_FIXED_MS = 25.0
 PORT_PER_TEMPLATE_MS = 0.28
-
-
-def _best(repeat: int, fn, inner: int = 1) -> float:
-    """Smallest wall time of ``inner`` calls of fn over ``repeat`` rounds, per call, milliseconds."""
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / inner)
-    return best * 1e3
 
 
 def _bank(kernels: vtm.VtKernels, norm: list[np.ndarray], n: int) -> vtm.TemplateBank:
@@ -100,23 +88,23 @@ def main(argv: list[str] | None = None) -> int:
                 state, _ = vtm.step(kernels, state, img)
             counts.append(state.count)
 
-        seq_ms = _best(args.repeat, sequence) / n
+        seq_ms = 1e3 * best_of(sequence, args.repeat) / n
         rows.append((f"{label}: whole sequence, templates 0 -> {counts[-1]}", f"{seq_ms:.2f}", "ms/frame"))
 
     params = vtm.VisualTemplateParams()
     kernels = vtm.build_kernels(params, images[0].shape)
     norm = [vtm.patch_normalise(params, vtm.preprocess(kernels, img)) for img in images]
     probe = images[n // 2]
-    fixed_ms = _best(args.repeat, lambda: vtm.patch_normalise(params, vtm.preprocess(kernels, probe)), inner=50)
+    fixed_ms = 1e3 * best_of(lambda: vtm.patch_normalise(params, vtm.preprocess(kernels, probe)), args.repeat, 50)
     rows.append(("fixed: crop, resize 27x48, patch normalisation", f"{fixed_ms:.3f}", "ms/frame"))
     for size in (129, 1000):
         bank = _bank(kernels, norm, size)
         inner = max(1, 2000 // size)
         cur = norm[n // 2]
-        step_ms = _best(args.repeat, partial(vtm.step, kernels, bank, probe), inner=inner)
-        exact_ms = _best(args.repeat, partial(vtm.match_templates, kernels, cur, bank.templates), inner=inner)
-        screened_ms = _best(args.repeat, partial(vtm.best_match, kernels, cur, bank.templates,
-                                                 bank.store.templates32[:size], bank.store.l1[:size]), inner=inner)
+        step_ms = 1e3 * best_of(partial(vtm.step, kernels, bank, probe), args.repeat, inner)
+        exact_ms = 1e3 * best_of(partial(vtm.match_templates, kernels, cur, bank.templates), args.repeat, inner)
+        screened_ms = 1e3 * best_of(partial(vtm.best_match, kernels, cur, bank.templates,
+                                            bank.store.templates32[:size], bank.store.l1[:size]), args.repeat, inner)
         rows.append((f"one frame, {size} stored templates (step)", f"{step_ms:.2f}", "ms/frame"))
         rows.append(("  matching as step does it (float32 screen, exact re-score)",
                      f"{screened_ms / size * 1e3:.1f}", "us/template"))

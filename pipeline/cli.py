@@ -216,10 +216,12 @@ def run(recording: Path, output: Path | None, stage_list: str, preset: str | Non
 @click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a recorded parameter.")
 @click.option("-o", "--output", type=click.Path(path_type=Path),
               help="Recording to write [default: <recording>-replay-<stage>.mcap beside it].")
+@click.option("--downstream", is_flag=True,
+              help="Also rerun the recorded stages that consume its outputs, directly or through others.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @_viz_option
-def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path | None, force: bool,
-           viz_text: str | None) -> None:
+def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path | None, downstream: bool,
+           force: bool, viz_text: str | None) -> None:
     """Rerun one stage from its recorded inputs and parameters; print what changed."""
     from pipeline import config, provenance, registry
     from pipeline.compare import diff_channel
@@ -238,24 +240,28 @@ def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path
     if record.get("version") != str(cls.VERSION):
         click.echo(f"note: {stage_name} was recorded by version {record.get('version')}; "
                    f"replaying with version {cls.VERSION}", err=True)
-    overrides = config.parse_sets(sets, [stage_name]).get(stage_name, {})
-    params = config.params_from_json(cls.Params, stage_name, record.get("params", "{}"), overrides)
-    lagged = [p.topic for p in cls.inputs if p.lag]
+    names = _downstream(stage_name, sorted(recorded)) if downstream else [stage_name]
+    overrides = config.parse_sets(sets, names)
+    staged = [(registry.get(n), config.params_from_json(registry.get(n).Params, n, recorded[n].get("params", "{}"),
+                                                        overrides.get(n, {}))) for n in names]
+    rerun_topics = {p.topic for c, _ in staged for p in c.outputs}
+    lagged = [p.topic for c, _ in staged for p in c.inputs if p.lag and p.topic not in rerun_topics]
     if lagged:
         click.echo(f"note: {stage_name} reads {', '.join(lagged)} from the previous frame; replay is open "
-                   f"loop (recorded values)", err=True)
+                   f"loop (recorded values){'' if downstream else '; --downstream closes it'}", err=True)
+    if len(names) > 1:
+        click.echo(f"replaying {', '.join(names)}", err=True)
     output = output or recording.with_name(f"{recording.stem}-replay-{stage_name}.mcap")
     count = max((rec.channels[p.topic].message_count for p in cls.inputs if p.topic in rec.channels),
                 default=None)
     sink = _viz_sink(viz_text, output, force)
     with _progress(count, f"replay {stage_name}") as bar:
-        result = run_stages(rec, output, [(cls, params)], command=_command_line(), force=force, progress=bar,
-                            sink=sink)
+        result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar, sink=sink)
     _report(result)
     if sink is not None:
         sink.linger()
     new = Recording(result.path)
-    for port in cls.outputs:
+    for port in (port for c, _ in staged for port in c.outputs):
         if port.topic not in rec.channels:
             click.echo(f"{port.topic}: new channel ({new.channels[port.topic].message_count} messages)")
             continue
@@ -270,6 +276,24 @@ def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path
             click.echo(f"  {f.field:<28} max |delta| {f.max_abs:.6g}  "
                        f"({f.frames_differing}/{f.frames_compared} frames)")
     _report_trajectory_change(rec, new)
+
+
+def _downstream(stage_name: str, recorded: list[str]) -> list[str]:
+    """``stage_name`` and every recorded stage that reads what it (or another of these) writes."""
+    from pipeline import registry
+
+    names = [stage_name]
+    produced = {p.topic for p in registry.get(stage_name).outputs}
+    grew = True
+    while grew:
+        grew = False
+        for name in recorded:
+            cls = registry.get(name)
+            if name not in names and any(p.topic in produced for p in cls.inputs):
+                names.append(name)
+                produced |= {p.topic for p in cls.outputs}
+                grew = True
+    return [cls.name for cls in registry.order([registry.get(n) for n in names])]
 
 
 def _report_trajectory_change(old: Any, new: Any) -> None:

@@ -10,6 +10,7 @@ complete ``FileDescriptorSet``, so any protobuf reader decodes our files without
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import typing
 from dataclasses import dataclass
@@ -169,21 +170,39 @@ def proto_text(cls: type) -> str:
 # --- values ---------------------------------------------------------------------------------------
 
 
-def _to_proto(msg: Any, pb_cls: type[Message]) -> Message:
-    kwargs: dict[str, Any] = {}
+_PLAIN, _TIMESTAMP, _MESSAGE = 0, 1, 2
+
+
+@functools.cache
+def _plan(cls: type, pb_cls: type[Message]) -> tuple[tuple[str, int, Any], ...]:
+    """How each field of ``cls`` goes into ``pb_cls``, worked out once per type: looking fields and
+    descriptors up on every message cost ~0.2 ms a message, a tenth of a learned frame's budget."""
     fields = pb_cls.DESCRIPTOR.fields_by_name
-    for f in dataclasses.fields(msg):
-        value = getattr(msg, f.name)
+    plan = []
+    for f in dataclasses.fields(cls):
         fd = fields.get(f.name)
         if fd is None:
             raise CodecError(f"{pb_cls.DESCRIPTOR.full_name} has no field {f.name!r}")
         if fd.message_type is not None and fd.message_type.full_name == "google.protobuf.Timestamp":
-            seconds, nanos = divmod(int(value), _NS)
-            kwargs[f.name] = timestamp_pb2.Timestamp(seconds=seconds, nanos=nanos)
-        elif dataclasses.is_dataclass(value):
-            kwargs[f.name] = _to_proto(value, message_factory.GetMessageClass(fd.message_type))
+            plan.append((f.name, _TIMESTAMP, None))
+        elif fd.message_type is not None:
+            plan.append((f.name, _MESSAGE, message_factory.GetMessageClass(fd.message_type)))
         else:
-            kwargs[f.name] = value
+            plan.append((f.name, _PLAIN, None))
+    return tuple(plan)
+
+
+def _to_proto(msg: Any, pb_cls: type[Message]) -> Message:
+    kwargs: dict[str, Any] = {}
+    for name, kind, sub in _plan(type(msg), pb_cls):
+        value = getattr(msg, name)
+        if kind == _TIMESTAMP:
+            seconds, nanos = divmod(int(value), _NS)
+            kwargs[name] = timestamp_pb2.Timestamp(seconds=seconds, nanos=nanos)
+        elif kind == _MESSAGE and dataclasses.is_dataclass(value):
+            kwargs[name] = _to_proto(value, sub)
+        else:
+            kwargs[name] = value
     return pb_cls(**kwargs)
 
 

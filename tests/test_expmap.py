@@ -453,3 +453,30 @@ def test_replay_reports_the_trajectory_error_change(kitti_map: list[Path], tmp_p
     assert [ln.split()[0] for ln in lines] == ["vo", "expmap"], result.output
     # kitti07_f160's VO against its ground truth, Sim(3): 3.970 m (the figure `pipeline eval` prints).
     assert "3.9699 m -> 3.9699 m (+0.0000 m" in lines[0]
+
+
+def test_replay_downstream_reruns_the_consumers(kitti_map: list[Path], tmp_path: Path) -> None:
+    """`replay --stage hdcn --downstream` reruns gcn and expmap on the new head direction (closed loop),
+    and leaves vo's recorded channels as they were."""
+    from click.testing import CliRunner
+
+    from helpers import channel_payloads
+    from pipeline.cli import main
+
+    out = tmp_path / "down.mcap"
+    result = CliRunner().invoke(main, ["replay", "--stage", "hdcn", str(kitti_map[0]), "--downstream", "--set",
+                                       "hdcn.backend=cann", "--set", "gcn.backend=cann", "-o", str(out),
+                                       "--viz", "none"])
+    assert result.exit_code == 0, result.output
+    assert "replaying hdcn, gcn, expmap" in result.output
+    rec = Recording(out)
+    assert json_backend(rec, "hdcn") == "cann" and json_backend(rec, "gcn") == "cann"
+    old, new = channel_payloads(kitti_map[0]), channel_payloads(out)
+    assert old["/vo/odometry"] == new["/vo/odometry"]
+    assert old["/gcn/state"] != new["/gcn/state"] and "/gcn/state: changed" in result.output
+
+
+def json_backend(rec: Recording, stage: str) -> str:
+    import json
+
+    return json.loads(rec.metadata[f"pipeline.stage.{stage}"]["params"])["backend"]
