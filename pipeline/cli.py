@@ -244,6 +244,9 @@ def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path
     overrides = config.parse_sets(sets, names)
     staged = [(registry.get(n), config.params_from_json(registry.get(n).Params, n, recorded[n].get("params", "{}"),
                                                         overrides.get(n, {}))) for n in names]
+    staged = [(c, _recorded_weights(rec, c.name, recorded[c.name], params, "weights" in overrides.get(c.name, {}),
+                                    output or recording))
+              for c, params in staged]
     rerun_topics = {p.topic for c, _ in staged for p in c.outputs}
     lagged = [p.topic for c, _ in staged for p in c.inputs if p.lag and p.topic not in rerun_topics]
     if lagged:
@@ -276,6 +279,39 @@ def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path
             click.echo(f"  {f.field:<28} max |delta| {f.max_abs:.6g}  "
                        f"({f.frames_differing}/{f.frames_compared} frames)")
     _report_trajectory_change(rec, new)
+
+
+def _recorded_weights(rec: Any, name: str, record: dict[str, str], params: Any, overridden: bool,
+                      output: Path) -> Any:
+    """Replay with the weights the stage was recorded with: when the file its parameters name is gone
+    or holds other weights (sha256), use the copy attached to the recording, extracted beside the output
+    as ``.models/<sha256>.npz``."""
+    import dataclasses
+
+    from models import shipped
+    from pipeline import provenance
+    from stages.cellnet import weights_sha256
+
+    sha = record.get("model_sha256")
+    if not sha or overridden or not hasattr(params, "weights"):
+        return params
+    current = Path(params.weights) if params.weights else shipped(name)
+    if current.is_file() and weights_sha256(current) == sha:
+        return params
+    att = next((a for a in rec.attachments() if a.name == provenance.model_attachment_name(sha)), None)
+    if att is None:
+        click.echo(f"note: {name}'s recorded weights (sha256 {sha[:12]}) are neither at {current} nor attached; "
+                   f"replaying with {current}", err=True)
+        return params
+    target = output.parent / ".models" / f"{sha}.npz"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if not target.is_file():
+        tmp = target.with_name(target.name + ".partial")
+        tmp.write_bytes(att.data)
+        os.replace(tmp, target)
+    click.echo(f"note: {name} replays with the weights attached to the recording (sha256 {sha[:12]}), "
+               f"extracted to {target}", err=True)
+    return dataclasses.replace(params, weights=str(target))
 
 
 def _downstream(stage_name: str, recorded: list[str]) -> list[str]:

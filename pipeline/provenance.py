@@ -24,6 +24,13 @@ PARENT = "pipeline.parent"
 SOURCE = "pipeline.source"
 STAGE_PREFIX = "pipeline.stage."
 CONFIG_ATTACHMENT = "config.json"
+MODEL_ATTACHMENT_PREFIX = "models/"
+"""Weights a stage ran with are attached as ``models/<sha256>.npz`` (content-addressed, so a run that
+inherits its parent's attachment and writes the same one again stores it once)."""
+
+
+def model_attachment_name(sha256: str) -> str:
+    return f"{MODEL_ATTACHMENT_PREFIX}{sha256}.npz"
 _LIBRARIES = ("numpy", "opencv-python-headless", "mcap", "protobuf", "click")
 
 

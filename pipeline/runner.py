@@ -271,6 +271,7 @@ def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type]
         out.add_metadata(provenance.STAGE_PREFIX + cls.name,
                          provenance.stage_record(cls, params_of[cls.name], stage_extra.get(cls.name)))
     resolved: dict[str, Any] = {}
+    attached: set[str] = set()
     for att in parent.attachments():
         if att.name == provenance.CONFIG_ATTACHMENT:
             try:
@@ -279,6 +280,18 @@ def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type]
                 pass
         else:
             out.add_attachment(att.name, att.media_type, att.data)
+            attached.add(att.name)
+    # The weights themselves, so the recording replays where only the recording is (architecture:
+    # provenance); a stage's record names them by sha256.
+    for name, extra in stage_extra.items():
+        sha, path = extra.get("model_sha256"), extra.get("weights")
+        if sha and path and provenance.model_attachment_name(sha) not in attached:
+            try:
+                data = Path(path).read_bytes()
+            except OSError as exc:
+                raise PipelineError(f"stage {name}: cannot read its weights {path} to attach them: {exc}") from None
+            out.add_attachment(provenance.model_attachment_name(sha), "application/x-npz", data)
+            attached.add(provenance.model_attachment_name(sha))
     resolved.update({cls.name: params_dict(params_of[cls.name]) for cls in ordered})
     out.add_attachment(provenance.CONFIG_ATTACHMENT, "application/json",
                        json.dumps(resolved, sort_keys=True, indent=2).encode())

@@ -223,7 +223,9 @@ def relax(m: ExpMapArrays, alpha: float, loops: int) -> None:
     index; each node then moves by ``alpha / degree`` times its sum. No loop over nodes or links.
     """
     n, k = m.num_nodes, m.num_links
-    if k == 0:
+    if k < n:
+        # Fewer links than nodes: no loop was closed yet (each new node brings one link), the graph is a
+        # tree and every link holds exactly as placed (eq. 16): eq. 17 has nothing to correct.
         return
     pose = m.pose[:, :n]
     lf, lt, geom = m.link_from[:k], m.link_to[:k], m.geom[:, :k]
@@ -292,7 +294,7 @@ def solve(m: ExpMapArrays, rounds: int = 3, iterations: int = 2000, tol: float =
     with the from-node's yaw). Used once, after the last frame, for the final corrected trajectory.
     """
     n, k = m.num_nodes, m.num_links
-    if k == 0:
+    if k < n:  # a tree: already the fixed point (see ``relax``)
         return
     pose = m.pose[:, :n]
     lf, lt, geom = m.link_from[:k], m.link_to[:k], m.geom[:, :k]

@@ -306,3 +306,35 @@ def test_neuroslam_parameters_are_checked() -> None:
         config.build_params(GcnStage.Params, "gcn", {"vt_gain": "1.5"})
     with pytest.raises(config.ConfigError, match="vt_sigma_cells must be positive"):
         config.build_params(GcnStage.Params, "gcn", {"vt_sigma_cells": "0"})
+
+
+def test_weights_are_attached_and_replay_uses_them_when_the_file_changed(kitti_run: Path, tmp_path: Path) -> None:
+    """Architecture (provenance): the weights are an attachment, so a recording replays on a machine
+    that has only the recording, even after the weights file it names was replaced."""
+    import shutil
+
+    from click.testing import CliRunner
+
+    from helpers import channel_payloads
+    from models import shipped
+    from pipeline import config, provenance
+    from pipeline.cli import main
+    from pipeline.recording import Recording
+    from pipeline.runner import run_stages
+    from stages import HdcnStage
+    from stages.cellnet import weights_sha256
+
+    own = tmp_path / "my-hdcn.npz"
+    shutil.copy(shipped("hdcn"), own)
+    run = tmp_path / "run.mcap"
+    run_stages(Recording(kitti_run), run, [(HdcnStage, config.build_params(HdcnStage.Params, "hdcn",
+                                                                            {"weights": str(own)}))], command="t")
+    sha = weights_sha256(own)
+    names = [a.name for a in Recording(run).attachments()]
+    assert names.count(provenance.model_attachment_name(sha)) == 1
+    own.write_bytes(shipped("gcn").read_bytes())  # the file the run names now holds other weights
+    out = tmp_path / "replayed.mcap"
+    result = CliRunner().invoke(main, ["replay", "--stage", "hdcn", str(run), "-o", str(out), "--viz", "none"])
+    assert result.exit_code == 0, result.output
+    assert "replays with the weights attached to the recording" in result.output
+    assert channel_payloads(out)["/hdcn/state"] == channel_payloads(run)["/hdcn/state"]

@@ -50,3 +50,16 @@ def test_demo_refuses_to_clobber_an_earlier_demo(demo_dir: Path) -> None:
     result = CliRunner().invoke(main, ["demo", "-o", str(demo_dir), "--frames", "10", "--viz", "none"])
     assert result.exit_code == 1
     assert "holds an earlier demo; pass --force" in result.output
+
+
+def test_demo_without_matplotlib_names_the_extra_before_any_work(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # `import matplotlib...` now raises ImportError
+    result = CliRunner().invoke(main, ["demo", "-o", str(tmp_path / "d"), "--viz", "none"])
+    assert result.exit_code == 1
+    assert "pip install -e '.[plot]'" in result.output
+    assert not (tmp_path / "d").exists()

@@ -29,6 +29,9 @@ def test_recorded_odometry_matches_the_port(kitti_run: Path, reference_dir: Path
     assert (np.abs(yaw - col["yaw_rot_v_rad"]) <= 1e-9).mean() >= 0.98
     assert (np.abs(trans - col["trans_v"]) <= 1e-6 * np.abs(col["trans_v"])).mean() >= 0.98
     assert all(o.height_v == 0.0 and o.mode == 0 for o in odo)
+    # Beyond the tolerances above: with the default precision="float32" (the port's arithmetic) both
+    # match the reference bit for bit on every frame.
+    assert np.array_equal(yaw, col["yaw_rot_v_rad"]) and np.array_equal(trans, col["trans_v"])
     assert np.degrees(np.abs(np.cumsum(yaw) - np.cumsum(col["yaw_rot_v_rad"]))).max() <= 1.0
     # Raw diagnostics are consistent with the values: yaw = offset * 75/240 degrees when accepted.
     for o in odo:

@@ -64,8 +64,14 @@ def command(output: Path, frames: int | None, seed: int, jobs: int, viz_text: st
     from pipeline.synth.writer import write_sequence
     from pipeline.viz import default_spec, parse_viz, view_recordings
 
+    from pipeline.plot import check_plot_path
+
     started = time.perf_counter()
     command_line = _command_line()
+    try:
+        check_plot_path(output / "trajectories.png")  # before a minute of work, not after
+    except PipelineError as exc:
+        raise PipelineError(f"the demo draws its trajectories: {exc}") from None
     if output.exists() and any(output.iterdir()) and not force:
         raise PipelineError(f"{output} holds an earlier demo; pass --force to replace it")
     spec = parse_viz(viz_text) if viz_text else default_spec()
