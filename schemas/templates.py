@@ -39,6 +39,8 @@ class VtMatch:
     best_template_id: int = 0
     """Stored template with the lowest score this frame (0: none scored below the dummy's 10); ``score``
     and ``shift_*_px`` are its. Equals ``template_id`` on a match; on a creation it is the nearest miss."""
-    stored_valid: bool = False
-    """Whether the stored state came from real cell messages (False for a template created before the
-    cells produced anything, e.g. on the first frame, or in a run without cell stages)."""
+    stored_gc_valid: bool = False
+    """Whether ``gc_*_cells`` came from a real /gcn/state (False for a template created before the grid
+    cells produced anything, e.g. on the first frame, or in a run without the gcn stage)."""
+    stored_hdc_valid: bool = False
+    """The same for ``hdc_*_cells`` and /hdcn/state."""

@@ -110,7 +110,10 @@ def _heading(p: GcnParams, hd: HdcState | None, vo_yaw: float) -> float:
     if hd is None or p.heading == "vo":
         return vo_yaw % (2 * math.pi)
     if hd.backend == "neuroslam":
-        return hd.yaw_cells * CELL_RAD  # MATLAB's curYawTheta * YAW_HEIGHT_HDC_Y_TH_SIZE, exactly
+        # MATLAB passes curYawTheta * YAW_HEIGHT_HDC_Y_TH_SIZE; its decode is 1-based, so its heading is
+        # one cell (10 degrees) ahead of the packet's own yaw and its grid path turns by 10 degrees as a
+        # whole. We pass the packet's yaw (0-based), the heading the head-direction sheet integrated.
+        return hd.yaw_cells * CELL_RAD
     return hd.yaw_rad % (2 * math.pi)
 
 
@@ -149,7 +152,7 @@ class GcnStage:
         if p.heading == "hdcn" and hd is None:
             raise StageError(f"stage gcn: gcn.heading=hdcn but there is no /hdcn/state at frame {inputs.frame}")
         match: VtMatch | None = inputs.get("/vt/match")
-        injects = lc.vt_injects(match, p.vt_inject)
+        injects = lc.vt_injects(match, p.vt_inject, "gc")
         vo_yaw = state.vo_yaw + odo.yaw_rot_v_rad
         v = p.trans_gain * odo.trans_v
         if ctx.cube is not None:
@@ -163,7 +166,7 @@ class GcnStage:
             assert match is not None
             # The template correction of the learned backends (stages.learned_cells), in NeuroSLAM cells.
             scale = p.cells_per_ring / lc.NEUROSLAM_CELLS
-            x, y, z = (pos + scale * lc.vt_pull(stored, dec / scale, p.vt_gain, p.vt_sigma_cells)
+            x, y, z = (pos + scale * lc.vt_pull(stored / scale, dec / scale, p.vt_gain, p.vt_sigma_cells)
                        for pos, stored, dec in zip((x, y, z), (match.gc_x_cells, match.gc_y_cells,
                                                               match.gc_z_cells), state.decoded))
         turn = 2 * math.pi / p.cells_per_ring

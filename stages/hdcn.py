@@ -119,7 +119,7 @@ class HdcnStage:
         p = ctx.params
         odo: VoOdometry = inputs["/vo/odometry"]
         match: VtMatch | None = inputs.get("/vt/match")
-        injects = lc.vt_injects(match, p.vt_inject)
+        injects = lc.vt_injects(match, p.vt_inject, "hdc")
         yaw_in = state.yaw_in + odo.yaw_rot_v_rad
         height_in = state.height_in + p.height_gain * odo.height_v
         if ctx.sheet is not None:
@@ -128,9 +128,12 @@ class HdcnStage:
         if injects and state.decoded:
             assert match is not None
             # The template correction of the learned backends (stages.learned_cells), in NeuroSLAM cells.
-            yaw_in += CELL_RAD * lc.vt_pull(match.hdc_yaw_cells, lc.to_cells(state.decoded[0], lc.NEUROSLAM_CELLS),
+            # The stored cells are this stage's own output, in cells_per_ring units: rescale to 36.
+            to_ns = lc.NEUROSLAM_CELLS / p.cells_per_ring
+            yaw_in += CELL_RAD * lc.vt_pull(match.hdc_yaw_cells * to_ns,
+                                            lc.to_cells(state.decoded[0], lc.NEUROSLAM_CELLS),
                                             p.vt_gain, p.vt_sigma_cells)
-            height_in += CELL_RAD * lc.vt_pull(match.hdc_height_cells,
+            height_in += CELL_RAD * lc.vt_pull(match.hdc_height_cells * to_ns,
                                                lc.to_cells(state.decoded[1], lc.NEUROSLAM_CELLS),
                                                p.vt_gain, p.vt_sigma_cells)
         yaw_in, height_in = lc.wrap(yaw_in), lc.wrap(height_in)

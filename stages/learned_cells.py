@@ -114,9 +114,12 @@ def vt_pull(stored_cells: float, decoded_cells: float, gain: float, sigma_cells:
     return gain * delta * math.exp(-(delta * delta) / (2.0 * sigma_cells * sigma_cells))
 
 
-def vt_injects(match: VtMatch | None, enabled: bool) -> bool:
-    """Whether a /vt/match message asks for NeuroSLAM's injection this frame (``inject`` and energy > 0)."""
-    return bool(enabled and match is not None and match.inject and match.energy > 0 and match.stored_valid)
+def vt_injects(match: VtMatch | None, enabled: bool, group: str) -> bool:
+    """Whether a /vt/match message asks for NeuroSLAM's injection this frame (``inject`` and energy > 0)
+    into the ``group`` ("gc" or "hdc") of cells, whose stored state must be a real one."""
+    if not (enabled and match is not None and match.inject and match.energy > 0):
+        return False
+    return bool(match.stored_gc_valid if group == "gc" else match.stored_hdc_valid)
 
 
 def activity_due(frame: int, every: int) -> bool:

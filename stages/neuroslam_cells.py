@@ -28,6 +28,10 @@ instead, one behaviour at a time; it exists to check this code against the port'
 
 Cells are 0-based like the port: MATLAB's one-hot starts (1, 1) and (18, 18, 18) are (0, 0) and
 (17, 17, 17) here. MATLAB's decode uses 1-based lookups, so its decoded values are these plus 1 (mod 36).
+Two consequences of that offset we do not copy, on purpose: MATLAB hands the grid cells a heading one
+cell (10 degrees) ahead of the head-direction packet (its whole grid path is turned by 10 degrees; the
+gcn stage passes the packet's own yaw), and its injection clip sends stored values in [35, 35.5) to cell
+0 (``inject_index`` takes the nearest cell on the ring).
 """
 
 from __future__ import annotations
@@ -94,11 +98,15 @@ def round_half_away(x: float) -> int:
 
 
 def inject_index(cells: float, port_bugs: PortBug = PortBug.NONE) -> int:
-    """Cell receiving a template's energy (section c step 1): MATLAB's clip(round(c), 1, 36), 0-based
-    (c in NeuroSLAM cells, 0-based). PortBug.INJECT: the port's clip(np.round(c), 1, 35)."""
+    """Cell receiving a template's energy (section c step 1), c in NeuroSLAM cells (0-based, [0, 36)):
+    the nearest cell on the ring, MATLAB's round (halves away from zero), wrapped (35.7 goes to cell 0).
+
+    MATLAB clips its 1-based decoded value, round(mod(c + 1, 36)) into [1, 36]: that wraps [35.5, 36)
+    to cell 0 as we do, but also sends [35, 35.5) to cell 0 instead of 35; we take the circular
+    nearest cell there. PortBug.INJECT: the port's clip(np.round(c), 1, 35)."""
     if port_bugs & PortBug.INJECT:
         return int(min(max(float(np.round(cells)), 1.0), N - 1))
-    return min(max(round_half_away(cells), 0), N - 1)
+    return round_half_away(cells) % N
 
 
 def _two_roll_moves(v: float) -> tuple[tuple[int, float], tuple[int, float]] | None:

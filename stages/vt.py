@@ -39,7 +39,8 @@ def _stored_cells(inputs: FrameInputs) -> tuple[float, float, float, float, floa
     """(gc x, y, z, hdc yaw, height) in cells from the previous frame's cell states; NaN where absent
     (the first frame, or runs without the cell stages). NaN, not 0: every backend starts elsewhere
     (NeuroSLAM's grid at cell 17, the learned cells at 0), so a made-up state would pull the cells to a
-    wrong place; the message marks such a template ``stored_valid=False`` and the cells ignore it."""
+    wrong place; the message marks such a group ``stored_gc_valid`` / ``stored_hdc_valid`` False and
+    that cell stage ignores the template."""
     gc: GcState | None = inputs.get(GC_TOPIC)
     hdc: HdcState | None = inputs.get(HDC_TOPIC)
     nan = math.nan
@@ -82,11 +83,12 @@ class VtStage:
         # second core slowed the (non-BLAS) matching 3-5x on the shared 2-core machine (measured).
         with limit_blas_threads(1):
             bank, r = vtm.step(kernels, bank, gray, _stored_cells(inputs))
-        valid = bool(np.all(np.isfinite(r.cells)))
+        finite = np.isfinite(np.asarray(r.cells, dtype=np.float64))
         gx, gy, gz, yaw, height = (float(c) for c in np.nan_to_num(np.asarray(r.cells, dtype=np.float64)))
         msg = VtMatch(
             frame=inputs.frame, timestamp=inputs.timestamp, template_id=r.template_id, created=r.created,
             score=r.score, num_templates=r.num_templates, inject=r.inject, energy=r.energy, decay=r.decay,
             shift_x_px=r.shift_x, shift_y_px=r.shift_y, gc_x_cells=gx, gc_y_cells=gy, gc_z_cells=gz,
-            hdc_yaw_cells=yaw, hdc_height_cells=height, best_template_id=r.best_id, stored_valid=valid)
+            hdc_yaw_cells=yaw, hdc_height_cells=height, best_template_id=r.best_id,
+            stored_gc_valid=bool(finite[:3].all()), stored_hdc_valid=bool(finite[3:].all()))
         return VtState(kernels, bank), {MATCH_TOPIC: msg}

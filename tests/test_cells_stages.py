@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -203,8 +204,8 @@ def _frame(i: int, trans_v: float = 0.0, yaw_v: float = 0.0, match: object | Non
 def _match(inject: bool = True, **stored: float):
     from schemas import VtMatch
 
-    return VtMatch(stored_valid=True, template_id=3, inject=inject, energy=0.0939 if inject else 0.0, decay=0.5,
-                   **stored)
+    return VtMatch(stored_gc_valid=True, stored_hdc_valid=True, template_id=3, inject=inject,
+                   energy=0.0939 if inject else 0.0, decay=0.5, **stored)
 
 
 def test_neuroslam_backends_inject_the_templates_energy() -> None:
@@ -338,3 +339,40 @@ def test_weights_are_attached_and_replay_uses_them_when_the_file_changed(kitti_r
     assert result.exit_code == 0, result.output
     assert "replays with the weights attached to the recording" in result.output
     assert channel_payloads(out)["/hdcn/state"] == channel_payloads(run)["/hdcn/state"]
+
+
+def test_each_cell_stage_uses_only_its_own_stored_group() -> None:
+    """A run with vt and only one cell stage (e.g. vo,vt,hdcn) stores a real head-direction state but no
+    grid state: hdcn still takes the template, gcn ignores it (review: one flag for both muted hdcn)."""
+    from stages.gcn import GcnParams, GcnStage
+    from stages.hdcn import HdcnParams, HdcnStage
+    from stages.neuroslam_cells import GridCells3D, YawHeightHdc
+
+    m = replace(_match(hdc_yaw_cells=2.0, gc_x_cells=15.0, gc_y_cells=19.0, gc_z_cells=17.0), stored_gc_valid=False)
+    stage = HdcnStage()
+    ctx = stage.setup(HdcnParams(backend="neuroslam"))
+    st, _ = stage.step(ctx, stage.init(ctx), _frame(0, match=m))
+    sheet = YawHeightHdc().init_state()
+    sheet[2, 0] += 0.0939
+    np.testing.assert_array_equal(st.cells, YawHeightHdc().step(sheet, 0.0, 0.0))
+    gstage = GcnStage()
+    ctx = gstage.setup(GcnParams(backend="neuroslam"))
+    st, _ = gstage.step(ctx, gstage.init(ctx), _frame(0, trans_v=0.3, match=m))
+    np.testing.assert_array_equal(st.cells, GridCells3D().step(GridCells3D().init_state(), 0.3, 0.0, 0.0))
+
+
+def test_learned_pull_reads_the_stored_state_in_the_stages_own_cell_units() -> None:
+    """With cells_per_ring = 72 the stored cells (this stage's own output) are rescaled to NeuroSLAM's 36
+    before the pull: a template stored at the decoded state itself pulls nothing."""
+    from stages.hdcn import HdcnParams, HdcnStage
+
+    stage = HdcnStage()
+    ctx = stage.setup(HdcnParams(backend="cann", cells_per_ring=72.0))
+    st, out = stage.init(ctx), None
+    for i in range(20):
+        st, out = stage.step(ctx, st, _frame(i, yaw_v=0.02))
+    here = out["/hdcn/state"]
+    st2, _ = stage.step(ctx, st, _frame(20, match=_match(hdc_yaw_cells=here.yaw_cells,
+                                                          hdc_height_cells=here.height_cells)))
+    st3, _ = stage.step(ctx, st, _frame(20))
+    assert abs(st2.yaw_in - st3.yaw_in) < 1e-9 and abs(st2.height_in - st3.height_in) < 1e-9

@@ -290,7 +290,7 @@ def test_template_gated_matching_follows_neuroslam() -> None:
     def feed(x: float, template: int, created: bool = False, yaw: float = 0.0) -> None:
         nonlocal state
         f = next(frame)
-        vt = VtMatch(f, f, stored_valid=True, template_id=template, created=created)
+        vt = VtMatch(f, f, stored_gc_valid=True, stored_hdc_valid=True, template_id=template, created=created)
         state, out = stage.step(ctx, state, _inputs(f, (x, 0, 0, yaw, 0), trans_v=0.1, vt=vt))
         assert out["/expmap/pose"].frame_id == "map"  # type: ignore[attr-defined]
 
@@ -327,7 +327,7 @@ def test_bad_input_values_are_named() -> None:
     bad = _inputs(3, (0, 0, 0, 0, 0), trans_v=float("nan"))
     with pytest.raises(StageError, match=r"/vo/odometry at frame 3 has trans_v=nan"):
         stage.step(ctx, state, bad)
-    vt = VtMatch(4, 4, stored_valid=True, template_id=0)
+    vt = VtMatch(4, 4, stored_gc_valid=True, stored_hdc_valid=True, template_id=0)
     with pytest.raises(StageError, match=r"/vt/match at frame 4 has template_id 0"):
         stage.step(ctx, state, _inputs(4, (0, 0, 0, 0, 0), vt=vt))
 
@@ -419,7 +419,7 @@ def test_kitti_template_gating_activates_the_experiences_the_port_does(kitti_map
     seen: set[int] = set()
     for i, row in enumerate(rows):
         t = int(row["vt_id"])
-        vt = VtMatch(i, i, stored_valid=True, template_id=t, created=t not in seen)
+        vt = VtMatch(i, i, stored_gc_valid=True, stored_hdc_valid=True, template_id=t, created=t not in seen)
         seen.add(t)
         msgs = {"/vo/odometry": vo[i], "/hdcn/state": hd[i], "/gcn/state": gc[i], "/vt/match": vt}
         state, _out = stage.step(ctx, state, FrameInputs(i, i, msgs, "expmap"))

@@ -136,7 +136,7 @@ def test_kernels_and_rounding() -> None:
     np.testing.assert_allclose(col[6:14], gaussian_1d(8, 1.9))
     assert col[6] < col[13] and gaussian_1d(8, 1.9).sum() == pytest.approx(1.0)
     assert [round_half_away(x) for x in (0.5, 1.5, 2.5, -0.5, 2.4999)] == [1, 2, 3, -1, 2]
-    assert [inject_index(c) for c in (0.4, 0.5, 2.5, 35.4, 35.7)] == [0, 1, 3, 35, 35]
+    assert [inject_index(c) for c in (0.4, 0.5, 2.5, 35.4, 35.7)] == [0, 1, 3, 35, 0]
     assert [inject_index(c, PortBug.INJECT) for c in (0.4, 0.5, 2.5, 35.7)] == [1, 1, 2, 35]
 
 
@@ -255,7 +255,7 @@ def test_sheet_matches_loop_reference() -> None:
         a = hdc.step(a, yaw_v, height_v, inject)
         if inject:
             ref = ref.copy()
-            ref[35, 1] += 0.09
+            ref[0, 1] += 0.09  # 35.6 cells: the nearest cell on the ring is 0 (inject_index wraps)
         ref = _loop_attract(ref, (8, 1.9), (5, 3.1))
         ref = _loop_two_roll(_loop_two_roll(ref, yaw_v, 0), height_v, 1)
         np.testing.assert_allclose(a, ref, rtol=0, atol=1e-12)

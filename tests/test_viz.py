@@ -258,8 +258,8 @@ def _handmade(path: Path) -> None:
             t = T0 + k * 100_000_000
             a = np.linspace(0, k * 0.3, k + 1)
             shrink = 1.0 - 0.01 * k
-            out.write("/vt/match", VtMatch(k, t, stored_valid=True, template_id=1 + k % 4, created=k < 4, score=0.5 * k,
-                                           num_templates=min(k + 1, 4)), k, t)
+            out.write("/vt/match", VtMatch(k, t, stored_gc_valid=True, stored_hdc_valid=True, template_id=1 + k % 4,
+                                           created=k < 4, score=0.5 * k, num_templates=min(k + 1, 4)), k, t)
             out.write("/expmap/graph", ExpmapGraph(
                 k, t, current_id=k, num_nodes=k + 1, num_links=k,
                 node_x=tuple(10 * shrink * np.cos(a)), node_y=tuple(10 * shrink * np.sin(a)),
