@@ -9,7 +9,7 @@ shared machine). The target is >= 100 rendered frames/s.
 
 from __future__ import annotations
 
-from _bench import REPO, best_of  # first: sets the thread limits before numpy loads
+from _bench import REPO, best_of, print_table  # first: sets the thread limits before numpy loads
 
 import argparse
 import tempfile
@@ -68,14 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     rows.append((f"carpark: write_sequence {args.frames} frames (render, encode, files)",
                  f"{args.frames / t_write:.0f}", "frames/s", ""))
 
-    print(f"pipeline synth speed: 480x270, 1 thread, best of {args.repeat} ({REPO.name})")
-    header = ("measurement", "value", "unit", "target")
-    widths = [max(len(r[i]) for r in [*rows, header]) for i in range(4)]
-    line = "  ".join(h.ljust(w) for h, w in zip(header, widths))
-    print(line)
-    print("-" * len(line))
-    for r in rows:
-        print("  ".join([r[0].ljust(widths[0]), r[1].rjust(widths[1]), r[2].ljust(widths[2]), r[3]]))
+    print_table(f"pipeline synth speed: 480x270, 1 thread, best of {args.repeat} ({REPO.name})", rows)
     return 0
 
 

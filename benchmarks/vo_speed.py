@@ -8,7 +8,7 @@ of N repeats over all frames, which is the least noisy estimate on a shared mach
 
 from __future__ import annotations
 
-from _bench import SHARED  # first: sets the thread limits before numpy loads
+from _bench import SHARED, png_blobs, print_table  # first: sets the thread limits before numpy loads
 
 import argparse
 import json
@@ -75,11 +75,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--repeat must be >= 1")
 
     cv2.setNumThreads(1)
-    paths = sorted(args.data.glob("*.png"))
-    if not paths:
+    blobs = png_blobs(args.data)
+    if not blobs:
         print(f"no PNG files in {args.data}", file=sys.stderr)
         return 2
-    blobs = [np.frombuffer(p.read_bytes(), dtype=np.uint8) for p in paths]
     n = len(blobs)
 
     def decode_all() -> list[np.ndarray]:
@@ -143,17 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         rows.append((f"NeuroSLAM port VO: {args.timing} not found", "-", "", ""))
 
-    print(
-        f"scanline VO speed: {n} frames {images[0].shape[1]}x{images[0].shape[0]}, 1 thread, best of {args.repeat}"
-    )
-    widths = [max(len(r[i]) for r in rows) for i in range(4)]
-    header = ("measurement", "value", "unit", "target")
-    widths = [max(w, len(h)) for w, h in zip(widths, header)]
-    line = "  ".join(h.ljust(w) for h, w in zip(header, widths))
-    print(line)
-    print("-" * len(line))
-    for r in rows:
-        print("  ".join([r[0].ljust(widths[0]), r[1].rjust(widths[1]), r[2].ljust(widths[2]), r[3]]))
+    print_table(f"scanline VO speed: {n} frames {images[0].shape[1]}x{images[0].shape[0]}, 1 thread, "
+                f"best of {args.repeat}", rows)
     return 0
 
 

@@ -19,7 +19,7 @@ section b, "Cost": about 25 ms plus 0.28 ms per template) is printed for it.
 
 from __future__ import annotations
 
-from _bench import SHARED, best_of  # first: sets the thread limits before numpy loads
+from _bench import SHARED, best_of, png_blobs  # first: sets the thread limits before numpy loads
 
 import argparse
 import json
@@ -61,11 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--repeat must be >= 1")
 
     cv2.setNumThreads(1)
-    paths = sorted(args.data.glob("*.png"))
-    if not paths:
+    blobs = png_blobs(args.data)
+    if not blobs:
         print(f"no PNG files in {args.data}", file=sys.stderr)
         return 2
-    images = [cv2.imdecode(np.frombuffer(p.read_bytes(), dtype=np.uint8), cv2.IMREAD_GRAYSCALE) for p in paths]
+    images = [cv2.imdecode(b, cv2.IMREAD_GRAYSCALE) for b in blobs]
     n = len(images)
 
     rows: list[tuple[str, str, str]] = []
