@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.rotations import matrix_to_quat, quat_multiply, quat_to_matrix
+
 ALIGNMENTS = ("sim3", "se3")
 MIN_PAIRS = 3
 
@@ -85,67 +87,6 @@ def series(times_ns: np.ndarray, frames: np.ndarray, xyz: np.ndarray, quat_xyzw:
 
 
 # --- rotations -------------------------------------------------------------------------------------
-
-def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
-    """N x 3 x 3 rotation matrices of N quaternions (x, y, z, w), normalised first (a zero one is the
-    identity, as in evo)."""
-    q = np.asarray(q_xyzw, dtype=np.float64).reshape(-1, 4)
-    n = np.einsum("ij,ij->i", q, q)
-    zero = n < np.finfo(np.float64).eps * 4.0
-    q = q * np.sqrt(np.where(zero, 0.0, 1.0 / np.where(zero, 1.0, n)))[:, None]
-    x, y, z, w = q.T
-    out = np.empty((len(q), 3, 3))
-    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    out[:, 0, 1] = 2 * (x * y - z * w)
-    out[:, 0, 2] = 2 * (x * z + y * w)
-    out[:, 1, 0] = 2 * (x * y + z * w)
-    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    out[:, 1, 2] = 2 * (y * z - x * w)
-    out[:, 2, 0] = 2 * (x * z - y * w)
-    out[:, 2, 1] = 2 * (y * z + x * w)
-    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    out[zero] = np.eye(3)
-    return out
-
-
-def quat_multiply(a_xyzw: np.ndarray, b_xyzw: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a * b`` (rotation ``a`` after ``b``'s frame change), row-wise, (x, y, z, w)."""
-    a = np.asarray(a_xyzw, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b_xyzw, dtype=np.float64).reshape(-1, 4)
-    ax, ay, az, aw = a.T
-    bx, by, bz, bw = b.T
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=1)
-
-
-def yaw_quaternions(yaw_rad: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) of rotations by ``yaw_rad`` about +z (the experience map's node orientation)."""
-    half = 0.5 * np.asarray(yaw_rad, dtype=np.float64)
-    zeros = np.zeros_like(half)
-    return np.stack([zeros, zeros, np.sin(half), np.cos(half)], axis=1)
-
-
-def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) with w >= 0 of one rotation matrix (Shepperd's largest-pivot method)."""
-    m = np.asarray(r, dtype=np.float64)
-    tr = np.trace(m)
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], 0.25 * s * s]) / s
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = math.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k]) * 2
-        q = np.empty(4)
-        q[i] = 0.25 * s
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-        q[3] = (m[k, j] - m[j, k]) / s
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
 
 def reexpress_body(poses: PoseSeries, body: np.ndarray) -> PoseSeries:
     """The same poses with orientations ``R_i @ body``: positions unchanged, body axes renamed. With

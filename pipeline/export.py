@@ -10,7 +10,6 @@ from pipeline import codec
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
 
-POSE_SCHEMAS = ("foxglove.PoseInFrame",)
 
 
 def _cell(value: Any) -> Any:
@@ -40,16 +39,15 @@ def write_csv(rec: Recording, topic: str, out: TextIO, arrays: bool = False) -> 
 
 
 def write_tum(rec: Recording, topic: str, out: TextIO, arrays: bool = False) -> int:
-    info = rec.channel(topic)
-    if info.schema_name not in POSE_SCHEMAS:
-        raise PipelineError(f"--format tum needs a pose channel ({', '.join(POSE_SCHEMAS)}); "
-                            f"{topic} is {info.schema_name}")
-    decode = rec.decoder(topic)
-    count = 0
-    for m in rec.messages([topic]):
-        p = decode(m.data).pose
-        values = (p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y,
-                  p.orientation.z, p.orientation.w)
-        out.write(f"{m.log_time / 1e9:.9f} " + " ".join(repr(float(v)) for v in values) + "\n")
-        count += 1
-    return count
+    """A pose channel (``foxglove.PoseInFrame``, one pose per message) or a ``pipeline.Trajectory`` (the
+    experience map's final trajectory) as TUM lines: the same readers and writer ``pipeline eval`` uses."""
+    from pipeline.trajectories import POSE_SCHEMA, TRAJECTORY_SCHEMA, read_pose_channel, read_trajectory_message
+    from pipeline.trajectories import write_tum as write_poses
+
+    schema = rec.channel(topic).schema_name
+    if schema == POSE_SCHEMA:
+        return write_poses(out, read_pose_channel(rec, topic))
+    if schema == TRAJECTORY_SCHEMA:
+        return write_poses(out, read_trajectory_message(rec, topic))
+    raise PipelineError(f"--format tum needs a pose channel ({POSE_SCHEMA} or {TRAJECTORY_SCHEMA}); "
+                        f"{topic} is {schema}")

@@ -166,8 +166,9 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
                     if m.topic in clock_topics:
                         t_ns = m.log_time
                 if m.topic in watched and m.topic not in shown:
-                    shown[m.topic] = current.get(m.topic) or _decode(parent, watched[m.topic],
-                                                                     watch_decoders[m.topic], m)
+                    decoded = current.get(m.topic)  # decoded once for the stages, shown as it is
+                    shown[m.topic] = decoded if decoded is not None else _decode(
+                        parent, watched[m.topic], watch_decoders[m.topic], m)
             if not clock_topics & current.keys():
                 if sink is not None and shown:
                     sink.frame(frame, t_ns, shown)

@@ -22,7 +22,8 @@ import numpy as np
 
 from pipeline import codec
 from pipeline.errors import PipelineError
-from pipeline.evaluate import OPTICAL_TO_FLU, PoseSeries, reexpress_body, series, yaw_quaternions
+from pipeline.evaluate import OPTICAL_TO_FLU, PoseSeries, reexpress_body, series
+from pipeline.rotations import yaw_quaternions
 from pipeline.recording import Recording
 from pipeline.sources import groundtruth as gtio
 from pipeline.sources.timestamps import read_times

@@ -31,16 +31,14 @@ from schemas import GcState, HdcState, VoOdometry, VtMatch
 from stages import learned_cells as lc
 from stages.cann import CANN3D, limit_blas_threads, ring_encode
 from stages.cell_data import NUM
-from stages.neuroslam_cells import CELL_RAD, GridCells3D
+from stages.neuroslam_cells import CELL_RAD, GC_START, GridCells3D
 
 STATE_TOPIC = "/gcn/state"
 HEADINGS = ("auto", "hdcn", "vo")
-_NEUROSLAM_START = 17.0
-"""NeuroSLAM's initial packet cell on every axis (MATLAB's 18, 1-based)."""
 
 
 @dataclass(frozen=True)
-class GcnParams:
+class GcnParams(lc.TemplateCueParams):
     backend: str = "ann"
     """``ann``: the learned GCN; ``cann``: the 37^3 CANN teacher run online (separable, ~1 ms/frame);
     ``neuroslam``: NeuroSLAM's 36^3 grid-cell attractor (reference/neuroslam.md section d)."""
@@ -65,18 +63,6 @@ class GcnParams:
     activity_every: int = 0
     """Record the cells every this many frames; 0: never. cann: the three per-axis marginals; neuroslam:
     the active cells of the cube (``active_index``/``active_value``). ann has no neurons to record."""
-
-    vt_inject: bool = True
-    """Use /vt/match when present: on frames where NeuroSLAM injects, neuroslam adds the energy at the
-    template's stored cell; ann/cann shift the dead-reckoned position toward the stored state."""
-
-    vt_gain: float = 0.2
-    """ann/cann: fraction of the gap to a template's stored state closed per injecting frame, per axis,
-    for close states (the pull is vt_gain * delta * exp(-delta^2 / (2 vt_sigma_cells^2)), NeuroSLAM cells)."""
-
-    vt_sigma_cells: float = 3.0
-    """ann/cann: width of that pull in NeuroSLAM cells (36 per turn); stored states far beyond it are
-    treated as false matches and barely pull."""
 
     def __post_init__(self) -> None:
         lc.check_params(self.backend, self.cells_per_ring, self.activity_every, self.vt_gain, self.vt_sigma_cells)
@@ -141,7 +127,7 @@ class GcnStage:
         if ctx.net is not None:
             return GcnState(cells=ctx.net.init_state(1))
         if ctx.cube is not None:
-            return GcnState(_NEUROSLAM_START, _NEUROSLAM_START, _NEUROSLAM_START, cells=ctx.cube.init_state())
+            return GcnState(float(GC_START), float(GC_START), float(GC_START), cells=ctx.cube.init_state())
         assert ctx.teacher is not None
         return GcnState(cells=ctx.teacher.init_state())
 

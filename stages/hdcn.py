@@ -35,7 +35,7 @@ STATE_TOPIC = "/hdcn/state"
 
 
 @dataclass(frozen=True)
-class HdcnParams:
+class HdcnParams(lc.TemplateCueParams):
     backend: str = "ann"
     """``ann``: the learned HDCN; ``cann``: BrainPy's CANN1D teacher (37 neurons) run online; ``neuroslam``:
     NeuroSLAM's 36x36 yaw-height attractor (reference/neuroslam.md section c)."""
@@ -53,18 +53,6 @@ class HdcnParams:
     activity_every: int = 0
     """Record the cells every this many frames; 0: never. cann: the 37 neurons of each ring; neuroslam:
     the 36x36 sheet (``sheet``, yaw-major). ann has no neurons to record."""
-
-    vt_inject: bool = True
-    """Use /vt/match when present: on frames where NeuroSLAM injects, neuroslam adds the energy at the
-    template's stored cell; ann/cann shift their integrated inputs toward the stored state."""
-
-    vt_gain: float = 0.2
-    """ann/cann: fraction of the gap to a template's stored state closed per injecting frame, for close
-    states (the pull is vt_gain * delta * exp(-delta^2 / (2 vt_sigma_cells^2)), delta in NeuroSLAM cells)."""
-
-    vt_sigma_cells: float = 3.0
-    """ann/cann: width of that pull in NeuroSLAM cells (36 per turn); stored states far beyond it are
-    treated as false matches and barely pull."""
 
     def __post_init__(self) -> None:
         lc.check_params(self.backend, self.cells_per_ring, self.activity_every, self.vt_gain, self.vt_sigma_cells)

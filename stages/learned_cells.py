@@ -26,6 +26,7 @@ is ``vt_gain * sigma * exp(-1/2)`` cells per frame.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,24 @@ from stages.cellnet import CellNet, WeightsError, load_weights, weights_sha256
 BACKENDS = ("ann", "cann", "neuroslam")
 NEUROSLAM_CELLS = 36.0
 """Cells per turn of every NeuroSLAM ring; the stored states of /vt/match are in these units."""
+
+
+@dataclass(frozen=True)
+class TemplateCueParams:
+    """What the hdcn and gcn stages share about /vt/match (their Params derive from this)."""
+
+    vt_inject: bool = True
+    """Use /vt/match when present: on frames where NeuroSLAM injects, neuroslam adds the energy at the
+    template's stored cell; ann/cann shift their integrated input (ring positions, or the dead-reckoned
+    position per axis) toward the stored state."""
+
+    vt_gain: float = 0.2
+    """ann/cann: fraction of the gap to a template's stored state closed per injecting frame, for close
+    states (the pull is vt_gain * delta * exp(-delta^2 / (2 vt_sigma_cells^2)), delta in NeuroSLAM cells)."""
+
+    vt_sigma_cells: float = 3.0
+    """ann/cann: width of that pull in NeuroSLAM cells (36 per turn); stored states far beyond it are
+    treated as false matches and barely pull."""
 
 
 def check_params(backend: str, cells_per_ring: float, activity_every: int, vt_gain: float = 0.0,

@@ -91,6 +91,10 @@ def circulant(kernel: np.ndarray, n: int = N) -> np.ndarray:
     return m
 
 
+GC_START = N // 2 - 1
+"""The grid cells' initial packet cell on every axis: 17, MATLAB's floor(36 / 2) = 18 (1-based)."""
+
+
 def round_half_away(x: float) -> int:
     """MATLAB's round: halves go away from zero (numpy's go to even)."""
     r = math.floor(abs(x) + 0.5)
@@ -375,7 +379,7 @@ class GridCells3D:
 
     def init_state(self) -> np.ndarray:
         g = np.zeros((N, N, N))
-        g[N // 2 - 1, N // 2 - 1, N // 2 - 1] = 1.0
+        g[GC_START, GC_START, GC_START] = 1.0
         return g
 
     def heading_from_yaw_cells(self, yaw_cells: float) -> float:

@@ -37,10 +37,25 @@ class VoState:
     yaw: float = 0.0
 
 
+_last_decoded: list[tuple[bytes, np.ndarray]] = []
+"""The last image decoded and its pixels: vo and vt read the same /camera/image message each frame, and
+the PNG decode (~2 ms) is the largest cost of a frame, so the second reader reuses the first's pixels.
+A memo of a pure function keyed by the bytes object itself (identity, then equality), so it cannot
+change a result; the array is read-only so no reader can alter what the other sees."""
+
+
 def decode_gray(image: CompressedImage, frame: int, stage: str = "vo") -> np.ndarray:
+    """The image as 8-bit grayscale, read-only; a clear error naming the stage and frame if it does not
+    decode."""
+    if _last_decoded:
+        data, gray = _last_decoded[0]
+        if data is image.data or data == image.data:
+            return gray
     gray = cv2.imdecode(np.frombuffer(image.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
     if gray is None:
         raise StageError(f"stage {stage}: the {image.format or 'unknown'} image at frame {frame} cannot be decoded")
+    gray.flags.writeable = False
+    _last_decoded[:] = [(image.data, gray)]
     return gray
 
 

@@ -480,3 +480,20 @@ def json_backend(rec: Recording, stage: str) -> str:
     import json
 
     return json.loads(rec.metadata[f"pipeline.stage.{stage}"]["params"])["backend"]
+
+
+def test_export_writes_the_final_trajectory_as_tum(kitti_map: list[Path], tmp_path: Path) -> None:
+    """`pipeline export --topic /expmap/trajectory --format tum`: one line per frame, the map's poses."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    out = tmp_path / "map.tum"
+    result = CliRunner().invoke(main, ["export", str(kitti_map[0]), "--topic", "/expmap/trajectory",
+                                       "--format", "tum", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = np.loadtxt(out)
+    (traj,) = _read(kitti_map[0], "/expmap/trajectory", Trajectory)
+    assert rows.shape == (160, 8)
+    np.testing.assert_array_equal(rows[:, 1], traj.x)
+    np.testing.assert_allclose(2 * np.arctan2(rows[:, 6], rows[:, 7]), traj.yaw, atol=1e-12)

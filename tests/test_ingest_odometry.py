@@ -18,7 +18,7 @@ from pipeline.errors import PipelineError
 from pipeline.ingest import IngestOptions, ingest
 from pipeline.recording import Recording
 from pipeline.runner import run_stages
-from pipeline.sources.groundtruth import quaternion_from_matrix
+from pipeline.rotations import matrix_to_quat as quaternion_from_matrix
 from schemas import GcState, HdcState, PoseInFrame, VoOdometry
 
 

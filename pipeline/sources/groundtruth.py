@@ -8,31 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import PipelineError
+from pipeline.rotations import matrix_to_quat
 from pipeline.sources.timestamps import parse_seconds
 
 GT_FORMATS = ("kitti", "tum")
-
-
-def quaternion_from_matrix(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation matrix, choosing the largest pivot for stability, with w >= 0."""
-    m = np.asarray(r, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = (( m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s)
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = (0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = ((m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s)
-    x, y, z, w = q
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    sign = -1.0 if w < 0 else 1.0
-    return (sign * x / n, sign * y / n, sign * z / n, sign * w / n)
 
 
 def _rows(path: Path, width: int, what: str) -> list[list[str]]:
@@ -72,7 +51,7 @@ def read_kitti(path: Path) -> np.ndarray:
     for i, parts in enumerate(rows):
         m = np.array(_floats(path, i + 1, parts)).reshape(3, 4)
         out[i, :3] = m[:, 3]
-        out[i, 3:] = quaternion_from_matrix(m[:, :3])
+        out[i, 3:] = matrix_to_quat(m[:, :3])
     return out
 
 

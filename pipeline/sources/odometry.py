@@ -57,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import PipelineError
+from pipeline.rotations import quat_to_matrix
 from pipeline.sources.timestamps import parse_seconds
 from schemas import Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
 
@@ -161,15 +162,6 @@ def _times(path: Path, numbers: list[int], texts: list[str]) -> np.ndarray:
     return times
 
 
-def _quaternion_matrices(q: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotation matrices of unit quaternions (x, y, z, w)."""
-    x, y, z, w = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1)], axis=1)
-
-
 def planar(rotations: np.ndarray, positions: np.ndarray, axes: str, path: Path, numbers: list[int]
            ) -> np.ndarray:
     """(N, 4) planar X, Y, up Z and unwrapped heading of body poses under ``axes`` (module docstring)."""
@@ -202,7 +194,7 @@ def read_tum(path: Path, axes: str) -> PlanarTrack:
     zero = np.flatnonzero(norm < 1e-9)
     if zero.size:
         raise PipelineError(f"{path}:{numbers[int(zero[0])]}: the quaternion is zero")
-    rot = _quaternion_matrices(q / norm[:, None])
+    rot = quat_to_matrix(q / norm[:, None])
     return PlanarTrack(Path(path), "tum", axes, times, planar(rot, values[:, :3], axes, path, numbers),
                        f"odometry file {Path(path).name}")
 
