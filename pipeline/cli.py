@@ -30,6 +30,10 @@ class _Group(click.Group):
         except KeyboardInterrupt as exc:
             click.echo(f"interrupted{': ' + str(exc) if str(exc) else ''}", err=True)
             sys.exit(130)
+        except OSError as exc:  # a read-only folder, a full disk, a file-size limit: one line, no traceback
+            where = f" {exc.filename}" if exc.filename else ""
+            click.echo(f"error:{where} {exc.strerror or exc}", err=True)
+            sys.exit(1)
 
 
 def _command_line() -> str:
@@ -58,8 +62,13 @@ def _cv_one_thread() -> None:
 
 
 def _warn_recovery(rec: Any) -> None:
-    if rec.recovery:
-        click.echo(f"warning: {rec.recovery}", err=True)
+    """Say once what was incomplete or damaged in a recording's chain (damage found while reading is
+    said when this is called again after the read)."""
+    text = rec.recovery
+    said = getattr(rec, "_said_recovery", None)
+    if text and text != said:
+        click.echo(f"warning: {text}", err=True)
+        rec._said_recovery = text
 
 
 @click.group(cls=_Group)
@@ -177,6 +186,12 @@ def _viz_sink(viz_text: str | None, output: Path, force: bool) -> Any:
                          lambda text: click.echo(f"warning: {text}", err=True), force=force)
 
 
+_parent_option = click.option("--parent", type=click.Path(path_type=Path),
+                              help="Where the recording's parent is now, when it was moved.")
+_strict_option = click.option("--strict", is_flag=True,
+                              help="Refuse a damaged recording instead of reading what precedes the damage.")
+
+
 @main.command()
 @click.argument("recording", type=click.Path(path_type=Path))
 @click.option("-o", "--output", type=click.Path(path_type=Path),
@@ -184,11 +199,15 @@ def _viz_sink(viz_text: str | None, output: Path, force: bool) -> Any:
 @click.option("--stages", "stage_list", default="vo", show_default=True, help="Comma-separated stages.")
 @click.option("--preset", help="Preset name (see `pipeline presets`) or a .toml file.")
 @click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a parameter.")
+@click.option("--flat", is_flag=True, help="Write one self-contained file (copy the parent's channels) "
+              "instead of a layer over the parent.")
+@_parent_option
+@_strict_option
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @_viz_option
 def run(recording: Path, output: Path | None, stage_list: str, preset: str | None, sets: tuple[str, ...],
-        force: bool, viz_text: str | None) -> None:
-    """Run stages over a recording and write a new one naming it as parent."""
+        flat: bool, parent: Path | None, strict: bool, force: bool, viz_text: str | None) -> None:
+    """Run stages over a recording and write a new one layered on it (its parent)."""
     from pipeline.recording import Recording
     from pipeline.runner import run_stages
 
@@ -197,17 +216,39 @@ def run(recording: Path, output: Path | None, stage_list: str, preset: str | Non
     if not names:
         raise PipelineError("--stages names no stage")
     staged = _resolve_params(names, preset, sets)
-    rec = Recording(recording)
+    rec = Recording(recording, parent=parent, strict=strict)
     _warn_recovery(rec)
     output = output or recording.with_name(f"{recording.stem}-{'-'.join(names)}.mcap")
     count = max((rec.channels[t].message_count for c, _ in staged for t in (p.topic for p in c.inputs)
                  if t in rec.channels), default=None)
     sink = _viz_sink(viz_text, output, force)
     with _progress(count, f"run {','.join(names)}") as bar:
-        result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar, sink=sink)
+        result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar, sink=sink,
+                            flat=flat)
     _report(result)
+    if result.parent_incomplete:
+        click.echo(f"warning: {result.parent_incomplete} (recorded in {result.path})", err=True)
     if sink is not None:
         sink.linger()
+
+
+@main.command()
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Self-contained file to write.")
+@_parent_option
+@_strict_option
+@click.option("--force", is_flag=True, help="Overwrite an existing output.")
+def flatten(recording: Path, output: Path, parent: Path | None, strict: bool, force: bool) -> None:
+    """Write a layered recording and its whole chain as one self-contained MCAP file."""
+    from pipeline.recording import Recording
+    from pipeline.recording import flatten as do_flatten
+
+    rec = Recording(recording, parent=parent, strict=strict)
+    _warn_recovery(rec)
+    do_flatten(rec, output, force=force, command=_command_line())
+    _warn_recovery(rec)
+    click.echo(f"wrote {output}: {len(rec.channels)} channels from {len(rec.chain())} file(s), "
+               f"{output.stat().st_size / 1e6:.2f} MB")
 
 
 @main.command()
@@ -216,120 +257,58 @@ def run(recording: Path, output: Path | None, stage_list: str, preset: str | Non
 @click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a recorded parameter.")
 @click.option("-o", "--output", type=click.Path(path_type=Path),
               help="Recording to write [default: <recording>-replay-<stage>.mcap beside it].")
-@click.option("--downstream", is_flag=True,
-              help="Also rerun the recorded stages that consume its outputs, directly or through others.")
+@click.option("--only", is_flag=True,
+              help="Rerun the stage alone; its recorded downstream stages' channels and records are dropped "
+                   "(they would be stale) [default: rerun them too].")
+@click.option("--downstream", is_flag=True, hidden=True, help="The default (kept for old scripts).")
+@_parent_option
+@_strict_option
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @_viz_option
-def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path | None, downstream: bool,
-           force: bool, viz_text: str | None) -> None:
-    """Rerun one stage from its recorded inputs and parameters; print what changed."""
-    from pipeline import config, provenance, registry
-    from pipeline.compare import diff_channel
+def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path | None, only: bool,
+           downstream: bool, parent: Path | None, strict: bool, force: bool, viz_text: str | None) -> None:
+    """Rerun a stage (and every recorded stage downstream of it) from recorded inputs; print what changed."""
+    from pipeline import registry
     from pipeline.recording import Recording
-    from pipeline.runner import run_stages
+    from pipeline.replay import channel_changes, default_output
+    from pipeline.replay import replay as do_replay
 
     _cv_one_thread()
-    rec = Recording(recording)
+    if only and downstream:
+        raise PipelineError("--only and --downstream contradict each other (downstream stages rerun by default)")
+    rec = Recording(recording, parent=parent, strict=strict)
     _warn_recovery(rec)
-    recorded = provenance.stage_records(rec.metadata)
-    if stage_name not in recorded:
-        raise PipelineError(f"{recording} has no recorded stage {stage_name!r} "
-                            f"(recorded: {', '.join(sorted(recorded)) or 'none'}); use `pipeline run` instead")
     cls = registry.get(stage_name)
-    record = recorded[stage_name]
-    if record.get("version") != str(cls.VERSION):
-        click.echo(f"note: {stage_name} was recorded by version {record.get('version')}; "
-                   f"replaying with version {cls.VERSION}", err=True)
-    names = _downstream(stage_name, sorted(recorded)) if downstream else [stage_name]
-    overrides = config.parse_sets(sets, names)
-    staged = [(registry.get(n), config.params_from_json(registry.get(n).Params, n, recorded[n].get("params", "{}"),
-                                                        overrides.get(n, {}))) for n in names]
-    staged = [(c, _recorded_weights(rec, c.name, recorded[c.name], params, "weights" in overrides.get(c.name, {}),
-                                    output or recording))
-              for c, params in staged]
-    rerun_topics = {p.topic for c, _ in staged for p in c.outputs}
-    lagged = [p.topic for c, _ in staged for p in c.inputs if p.lag and p.topic not in rerun_topics]
-    if lagged:
-        click.echo(f"note: {stage_name} reads {', '.join(lagged)} from the previous frame; replay is open "
-                   f"loop (recorded values){'' if downstream else '; --downstream closes it'}", err=True)
-    if len(names) > 1:
-        click.echo(f"replaying {', '.join(names)}", err=True)
-    output = output or recording.with_name(f"{recording.stem}-replay-{stage_name}.mcap")
+    output = output or default_output(recording, stage_name)
     count = max((rec.channels[p.topic].message_count for p in cls.inputs if p.topic in rec.channels),
                 default=None)
     sink = _viz_sink(viz_text, output, force)
     with _progress(count, f"replay {stage_name}") as bar:
-        result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar, sink=sink)
-    _report(result)
+        result = do_replay(rec, stage_name, sets=sets, output=output, only=only, force=force,
+                           command=_command_line(), progress=bar, sink=sink,
+                           note=lambda text: click.echo(text, err=True))
+    _report(result.run)
     if sink is not None:
         sink.linger()
     new = Recording(result.path)
-    for port in (port for c, _ in staged for port in c.outputs):
-        if port.topic not in rec.channels:
-            click.echo(f"{port.topic}: new channel ({new.channels[port.topic].message_count} messages)")
+    topics = [p.topic for n in result.stages for p in registry.get(n).outputs]
+    for topic, d in channel_changes(rec, new, topics):
+        count_new = new.channels[topic].message_count if topic in new.channels else 0
+        if d is None:
+            click.echo(f"{topic}: new channel ({count_new} messages)")
             continue
-        d = diff_channel(rec, new, port.topic)
         if d.identical_bytes:
-            click.echo(f"{port.topic}: identical ({new.channels[port.topic].message_count} messages)")
+            click.echo(f"{topic}: identical ({count_new} messages)")
             continue
         extra = f"; frames only in old {d.only_in_old}, only in new {d.only_in_new}" if (
             d.only_in_old or d.only_in_new) else ""
-        click.echo(f"{port.topic}: changed{extra}")
+        click.echo(f"{topic}: changed{extra}")
         for f in d.fields:
             click.echo(f"  {f.field:<28} max |delta| {f.max_abs:.6g}  "
                        f"({f.frames_differing}/{f.frames_compared} frames)")
+    for topic in result.dropped_topics:
+        click.echo(f"{topic}: dropped (stale: its stage was not rerun)")
     _report_trajectory_change(rec, new)
-
-
-def _recorded_weights(rec: Any, name: str, record: dict[str, str], params: Any, overridden: bool,
-                      output: Path) -> Any:
-    """Replay with the weights the stage was recorded with: when the file its parameters name is gone
-    or holds other weights (sha256), use the copy attached to the recording, extracted beside the output
-    as ``.models/<sha256>.npz``."""
-    import dataclasses
-
-    from models import shipped
-    from pipeline import provenance
-    from stages.cellnet import weights_sha256
-
-    sha = record.get("model_sha256")
-    if not sha or overridden or not hasattr(params, "weights"):
-        return params
-    current = Path(params.weights) if params.weights else shipped(name)
-    if current.is_file() and weights_sha256(current) == sha:
-        return params
-    att = next((a for a in rec.attachments() if a.name == provenance.model_attachment_name(sha)), None)
-    if att is None:
-        click.echo(f"note: {name}'s recorded weights (sha256 {sha[:12]}) are neither at {current} nor attached; "
-                   f"replaying with {current}", err=True)
-        return params
-    target = output.parent / ".models" / f"{sha}.npz"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    if not target.is_file():
-        tmp = target.with_name(target.name + ".partial")
-        tmp.write_bytes(att.data)
-        os.replace(tmp, target)
-    click.echo(f"note: {name} replays with the weights attached to the recording (sha256 {sha[:12]}), "
-               f"extracted to {target}", err=True)
-    return dataclasses.replace(params, weights=str(target))
-
-
-def _downstream(stage_name: str, recorded: list[str]) -> list[str]:
-    """``stage_name`` and every recorded stage that reads what it (or another of these) writes."""
-    from pipeline import registry
-
-    names = [stage_name]
-    produced = {p.topic for p in registry.get(stage_name).outputs}
-    grew = True
-    while grew:
-        grew = False
-        for name in recorded:
-            cls = registry.get(name)
-            if name not in names and any(p.topic in produced for p in cls.inputs):
-                names.append(name)
-                produced |= {p.topic for p in cls.outputs}
-                grew = True
-    return [cls.name for cls in registry.order([registry.get(n) for n in names])]
 
 
 def _report_trajectory_change(old: Any, new: Any) -> None:
@@ -363,56 +342,70 @@ def _fmt_time(ns: int) -> str:
     return f"{ns / 1e9:.6f}"
 
 
+def _printable(value: Any) -> str:
+    """Text from a recording, safe for a terminal: control characters (escape sequences) shown as ?."""
+    return "".join(ch if ch.isprintable() else "?" for ch in str(value))
+
+
 @main.command()
 @click.argument("recording", type=click.Path(path_type=Path))
-def inspect(recording: Path) -> None:
-    """Print channels, stages, provenance and attachments of a recording."""
+@_parent_option
+@_strict_option
+def inspect(recording: Path, parent: Path | None, strict: bool) -> None:
+    """Print channels, stages, provenance and attachments of a recording (read through its chain)."""
     import json
 
     from pipeline import provenance
     from pipeline.recording import Recording
 
-    rec = Recording(recording)
+    rec = Recording(recording, parent=parent, strict=strict)
+    ranges = rec.time_ranges()  # reads every message, so any damage is known before the status line
     _warn_recovery(rec)
     size = recording.stat().st_size
-    click.echo(f"{recording}  {size / 1e6:.2f} MB  {'complete' if rec.complete else 'INCOMPLETE (recovered)'}")
+    click.echo(f"{_printable(recording)}  {size / 1e6:.2f} MB  {rec.status()}")
     click.echo(f"sha256 {rec.sha256()}")
-    ranges = rec.time_ranges()
+    if rec.layered:
+        click.echo("layered on: " + " <- ".join(_printable(p) for p in rec.chain_paths()[1:]))
     click.echo("\nchannels:")
     width = max((len(t) for t in rec.channels), default=10)
     for topic, info in sorted(rec.channels.items()):
         start, end = ranges.get(topic, (0, 0))
         count = info.message_count
         span = f"{_fmt_time(start)} .. {_fmt_time(end)} s" if topic in ranges else "no messages"
-        click.echo(f"  {topic:<{width}}  {info.schema_name or '(schemaless)':<26} {count:>7} msgs  {span}")
+        where = "" if topic in rec.file.channels else "  (inherited)"
+        click.echo(f"  {_printable(topic):<{width}}  {_printable(info.schema_name or '(schemaless)'):<26} "
+                   f"{count:>7} msgs  {span}{where}")
     stages = provenance.stage_records(rec.metadata)
     if stages:
         click.echo("\nstages:")
         for name, data in sorted(stages.items()):
-            click.echo(f"  {name} v{data.get('version', '?')}  params sha256 {data.get('params_sha256', '')[:12]}")
+            click.echo(f"  {_printable(name)} v{_printable(data.get('version', '?'))}  params sha256 "
+                       f"{_printable(data.get('params_sha256', '')[:12])}")
             try:
                 params = json.loads(data.get("params", "{}"))
             except json.JSONDecodeError:
                 params = {}
+            if not isinstance(params, dict):
+                params = {}
             for k, v in sorted(params.items()):
-                click.echo(f"      {k} = {json.dumps(v)}")
+                click.echo(f"      {_printable(k)} = {_printable(json.dumps(v))}")
             for k, v in sorted(data.items()):
                 if k not in ("name", "version", "params", "params_sha256"):
-                    click.echo(f"    {k}: {v}")
+                    click.echo(f"    {_printable(k)}: {_printable(v)}")
     for title, key in (("run", provenance.RUN), ("run summary", provenance.RUN_SUMMARY),
                        ("parent", provenance.PARENT), ("source", provenance.SOURCE)):
         if key in rec.metadata:
             click.echo(f"\n{title}:")
             for k, v in rec.metadata[key].items():
-                click.echo(f"  {k}: {v}")
+                click.echo(f"  {_printable(k)}: {_printable(v)}")
     others = [k for k in rec.metadata if not k.startswith("pipeline.")]
     for k in others:
-        click.echo(f"\nmetadata {k}: {rec.metadata[k]}")
+        click.echo(f"\nmetadata {_printable(k)}: {_printable(rec.metadata[k])}")
     atts = rec.attachments()
     if atts:
         click.echo("\nattachments:")
         for a in atts:
-            click.echo(f"  {a.name}  {a.media_type}  {len(a.data)} bytes")
+            click.echo(f"  {_printable(a.name)}  {_printable(a.media_type)}  {len(a.data)} bytes")
 
 
 @main.command()
@@ -422,13 +415,17 @@ def inspect(recording: Path) -> None:
 @click.option("--format", "fmt", type=click.Choice(["csv", "tum"]), default="csv", show_default=True,
               help="tum: 'time x y z qx qy qz qw' for pose channels (evo reads it).")
 @click.option("--arrays", is_flag=True, help="Include array fields (as JSON lists) and byte counts.")
+@_parent_option
+@_strict_option
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
-def export(recording: Path, topic: str, output: Path | None, fmt: str, arrays: bool, force: bool) -> None:
+def export(recording: Path, topic: str, output: Path | None, fmt: str, arrays: bool, parent: Path | None,
+           strict: bool, force: bool) -> None:
     """Write one channel as CSV (frame, time, flattened fields) or as a TUM trajectory."""
+    from pipeline.atomic import atomic_output, check_output
     from pipeline.export import write_csv, write_tum
-    from pipeline.recording import Recording, check_output
+    from pipeline.recording import Recording
 
-    rec = Recording(recording)
+    rec = Recording(recording, parent=parent, strict=strict)
     _warn_recovery(rec)
     if output is not None:
         check_output(output, force)
@@ -436,11 +433,10 @@ def export(recording: Path, topic: str, output: Path | None, fmt: str, arrays: b
     if output is None:
         count = writer(rec, topic, sys.stdout, arrays=arrays)
     else:
-        tmp = output.with_name(output.name + ".partial")
-        with open(tmp, "w", newline="") as f:
+        with atomic_output(output, force=force, checked=True) as f:
             count = writer(rec, topic, f, arrays=arrays)
-        os.replace(tmp, output)
         click.echo(f"wrote {output}: {count} rows", err=True)
+    _warn_recovery(rec)
 
 
 # --- learned cells ----------------------------------------------------------------------------

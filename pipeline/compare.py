@@ -1,11 +1,20 @@
-"""What changed between two recordings' channels: max |delta| of every numeric field, frame by frame."""
+"""What changed between two recordings' channels: max |delta| of every numeric field, frame by frame.
+
+Ring coordinates (the cells' decoded positions and angles) are compared on the ring: 35.9 and 0.1
+cells on a 36-cell ring are 0.2 cells apart, not 35.8.
+"""
 
 from __future__ import annotations
 
+import json
+import math
 from dataclasses import dataclass
 
-from pipeline import codec
+from pipeline import codec, provenance
+from pipeline.errors import PipelineError
 from pipeline.recording import Recording
+
+_RING_SCHEMAS = ("pipeline.HdcState", "pipeline.GcState")
 
 
 @dataclass(frozen=True)
@@ -34,20 +43,48 @@ def _by_frame(rec: Recording, topic: str) -> dict[int, bytes]:
     return {m.frame: m.data for m in rec.messages([topic])}
 
 
+def ring_periods(rec: Recording, topic: str) -> dict[str, float]:
+    """Period of each ring-coordinate field of a cells channel: ``*_cells`` wrap at the stage's
+    ``cells_per_ring`` (as recorded), ``*_rad`` angles at 2 pi."""
+    info = rec.channels.get(topic)
+    if info is None or info.schema_name not in _RING_SCHEMAS:
+        return {}
+    stage = provenance.stage_records(rec.metadata).get(info.metadata.get("stage", ""), {})
+    try:
+        cells = float(json.loads(stage.get("params", "{}")).get("cells_per_ring", 36.0))
+    except (json.JSONDecodeError, TypeError, ValueError, AttributeError):
+        cells = 36.0
+    return {"*_cells": cells, "*_rad": 2 * math.pi}
+
+
+def _delta(key: str, a: float, b: float, periods: dict[str, float]) -> float:
+    d = abs(a - b)
+    for suffix, period in (("_cells", periods.get("*_cells")), ("_rad", periods.get("*_rad"))):
+        if period and key.endswith(suffix) and not key.endswith(("num", "den")) and math.isfinite(d):
+            d = d % period
+            return min(d, period - d)
+    return d
+
+
 def diff_channel(old: Recording, new: Recording, topic: str) -> ChannelDiff:
     a, b = _by_frame(old, topic), _by_frame(new, topic)
     common = sorted(a.keys() & b.keys())
     identical = a == b
     deltas: dict[str, list[float]] = {}
+    periods = ring_periods(new, topic)
     if not identical:
         dec_a, dec_b = old.decoder(topic), new.decoder(topic)
         for frame in common:
             if a[frame] == b[frame]:
                 continue
-            fa = _numeric(codec.flatten(dec_a(a[frame])))
-            fb = _numeric(codec.flatten(dec_b(b[frame])))
+            try:
+                fa = _numeric(codec.flatten(dec_a(a[frame])))
+                fb = _numeric(codec.flatten(dec_b(b[frame])))
+            except Exception as exc:  # a corrupt message is the file's fault: one line naming it
+                raise PipelineError(f"{topic} at frame {frame}: a message does not decode "
+                                    f"({type(exc).__name__}) in {old.path} or {new.path}") from None
             for key in fa.keys() & fb.keys():
-                d = abs(fa[key] - fb[key])
+                d = _delta(key, fa[key], fb[key], periods)
                 if d > 0:
                     deltas.setdefault(key, []).append(d)
     fields = tuple(FieldDelta(topic, k, max(v), len(v), len(common)) for k, v in sorted(deltas.items()))

@@ -1,13 +1,18 @@
 """The frame loop: recorded channels in, stages in dependency order, a new recording out.
 
-A run copies its parent's channels (byte for byte, so the new recording replays on its own), replaces
-the channels of the stages it runs, and records provenance. Frames are the clock: a frame is processed
-when any stage's recorded (not produced-in-run) required input has a message at that frame.
+A run writes a *layered* recording: only the channels of the stages it runs, its provenance, and a
+link to its parent (``recording.parent_link``); every reader sees the union of the chain. ``flat``
+copies the parent's channels as well (one self-contained file). Frames are the clock: a frame is
+processed when any stage's recorded (not produced-in-run) required input has a message at that frame.
+A reader thread reads, decodes and decompresses ahead of the stages (image decoding releases the GIL),
+and the runner hands each frame's decoded pixels to every stage that reads the image.
 """
 
 from __future__ import annotations
 
 import json
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -17,12 +22,16 @@ from typing import Any, Protocol
 from pipeline import codec, provenance, registry
 from pipeline.config import params_dict
 from pipeline.errors import PipelineError
-from pipeline.recording import RawMessage, Recording, RecordingWriter
+from pipeline.images import decode_gray
+from pipeline.recording import RawMessage, Recording, RecordingWriter, in_chain, parent_link
 from pipeline.stage import FrameInputs, StageError
-from schemas import ALL_SCHEMAS, StageTiming
+from pipeline.topics import timing as timing_topic
+from schemas import ALL_SCHEMAS, CompressedImage, StageTiming
 
 ProgressFn = Callable[[int], None]
 _SCHEMA_BY_NAME = {cls.PROTO_NAME: cls for cls in ALL_SCHEMAS}
+_PREFETCH = 32
+"""Frames the reader thread may run ahead (bounded: memory stays flat on long recordings)."""
 
 
 class FrameSink(Protocol):
@@ -41,10 +50,6 @@ class FrameSink(Protocol):
     def close(self) -> None: ...
 
 
-def timing_topic(stage_name: str) -> str:
-    return f"/{stage_name}/timing"
-
-
 @dataclass
 class RunResult:
     path: Path
@@ -52,6 +57,8 @@ class RunResult:
     wall_s: float
     stage_ms: dict[str, float] = field(default_factory=dict)
     replaced: list[str] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)
+    parent_incomplete: str | None = None
 
 
 def _group_by_frame(messages: Iterator[RawMessage]) -> Iterator[list[RawMessage]]:
@@ -91,20 +98,115 @@ def _external_inputs(parent: Recording, staged: list[tuple[type, Any]], produced
 
 def run_stages(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, command: str,
                force: bool = False, progress: ProgressFn | None = None,
-               stage_extra: dict[str, dict[str, str]] | None = None, sink: FrameSink | None = None
+               stage_extra: dict[str, dict[str, str]] | None = None, sink: FrameSink | None = None,
+               flat: bool = False, drop: set[str] | None = None, drop_stages: set[str] | None = None
                ) -> RunResult:
-    """Run ``staged`` (stage class, params) over ``parent`` and write ``out_path``; ``sink`` watches."""
+    """Run ``staged`` (stage class, params) over ``parent`` and write ``out_path``; ``sink`` watches.
+
+    ``drop`` names parent channels the output must not inherit and ``drop_stages`` the stage records it
+    must not carry (replay ``--only``: downstream results that would be stale)."""
+    if in_chain(out_path, parent):
+        raise PipelineError(f"{out_path} is a file of the input chain of {parent.path}; refusing to "
+                            f"overwrite it (choose another output)")
     try:
-        return _run(parent, out_path, staged, command=command, force=force, progress=progress,
-                    stage_extra=stage_extra, sink=sink)
+        return _run(parent, Path(out_path), staged, command=command, force=force, progress=progress,
+                    stage_extra=stage_extra, sink=sink, flat=flat, drop=set(drop or ()),
+                    drop_stages=set(drop_stages or ()))
     finally:
         if sink is not None:
             sink.close()
 
 
+@dataclass
+class _Frame:
+    frame: int
+    t_ns: int
+    current: dict[str, Any]
+    shown: dict[str, Any]
+    pixels: dict[str, Any]
+    raw: list[RawMessage]
+
+
+class _Reader:
+    """Reads, groups by frame and decodes the parent's messages in a thread, ahead of the stages."""
+
+    def __init__(self, parent: Recording, topics: set[str], externals: dict[str, type], clock: set[str],
+                 watched: dict[str, type], keep_raw: set[str]) -> None:
+        self.parent, self.topics, self.externals, self.clock = parent, topics, externals, clock
+        self.watched, self.keep_raw = watched, keep_raw
+        self.decoders = {t: parent.decoder(t) for t in set(externals) | set(watched)}
+        self.images = {t for t, cls in externals.items() if cls is CompressedImage}
+        self.queue: queue.Queue[Any] = queue.Queue(maxsize=_PREFETCH)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._work, name="pipeline-reader", daemon=True)
+
+    def __iter__(self) -> Iterator[_Frame]:
+        self.thread.start()
+        try:
+            while True:
+                item = self.queue.get()
+                if item is None:
+                    return
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            self.stop.set()
+            while self.thread.is_alive():
+                try:
+                    self.queue.get_nowait()
+                except queue.Empty:
+                    self.thread.join(0.05)
+
+    def _put(self, item: Any) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _work(self) -> None:
+        try:
+            seen: set[int] = set()
+            for group in _group_by_frame(self.parent.messages(self.topics)):
+                frame = group[0].frame
+                if frame in seen:
+                    raise PipelineError(f"{self.parent.path}: frame {frame} appears at two separate times; "
+                                        f"frames must be in time order")
+                seen.add(frame)
+                if not self._put(self._decode_group(group)):
+                    return
+            self._put(None)
+        except BaseException as exc:  # handed to the main thread, which raises it
+            self._put(exc)
+
+    def _decode_group(self, group: list[RawMessage]) -> _Frame:
+        current: dict[str, Any] = {}
+        shown: dict[str, Any] = {}
+        pixels: dict[str, Any] = {}
+        t_ns = group[0].log_time
+        for m in group:
+            if m.topic in self.externals and m.topic not in current:
+                current[m.topic] = _decode(self.parent, self.externals[m.topic], self.decoders[m.topic], m)
+                if m.topic in self.clock:
+                    t_ns = m.log_time
+                if m.topic in self.images:
+                    gray = decode_gray(current[m.topic].data)
+                    if gray is not None:
+                        pixels[m.topic] = gray
+            if m.topic in self.watched and m.topic not in shown:
+                decoded = current.get(m.topic)  # decoded once for the stages, shown as it is
+                shown[m.topic] = decoded if decoded is not None else _decode(
+                    self.parent, self.watched[m.topic], self.decoders[m.topic], m)
+        raw = [m for m in group if m.topic in self.keep_raw]
+        return _Frame(group[0].frame, t_ns, current, shown, pixels, raw)
+
+
 def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, command: str, force: bool,
-         progress: ProgressFn | None, stage_extra: dict[str, dict[str, str]] | None, sink: FrameSink | None
-         ) -> RunResult:
+         progress: ProgressFn | None, stage_extra: dict[str, dict[str, str]] | None, sink: FrameSink | None,
+         flat: bool, drop: set[str], drop_stages: set[str]) -> RunResult:
     ordered = registry.order([cls for cls, _ in staged])
     params_of = {cls.name: p for cls, p in staged}
     produced = {p.topic for cls in ordered for p in cls.outputs} | {timing_topic(c.name) for c in ordered}
@@ -115,7 +217,6 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
     if not clock_topics:
         raise PipelineError(f"stages {', '.join(c.name for c in ordered)} read no recorded channel "
                             f"of {parent.path}: nothing drives the frames")
-    decoders = {t: parent.decoder(t) for t in externals}
     instances = {cls.name: cls() for cls in ordered}
     try:
         ctxs = {cls.name: instances[cls.name].setup(params_of[cls.name]) for cls in ordered}
@@ -130,8 +231,9 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
             extra[cls.name].update(hook(ctxs[cls.name]))
 
     started = time.perf_counter()
+    inherited = [info for info in parent.channels.values() if info.topic not in produced | drop]
     with RecordingWriter(out_path, force=force) as out:
-        copied = [info for info in parent.channels.values() if info.topic not in produced]
+        copied = inherited if flat else []
         for info in copied:
             out.add_channel(info.topic, info.schema, message_encoding=info.message_encoding,
                             metadata=info.metadata)
@@ -139,36 +241,21 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
             for port in cls.outputs:
                 out.add_channel(port.topic, port.schema, metadata={"stage": cls.name})
             out.add_channel(timing_topic(cls.name), StageTiming, metadata={"stage": cls.name, "timing": "1"})
-        _write_metadata(out, parent, ordered, params_of, command, extra)
+        _write_metadata(out, parent, ordered, params_of, command, extra, flat=flat,
+                        inherits=[i.topic for i in inherited], drop_stages=drop_stages)
 
         copied_topics = {info.topic for info in copied}
-        watched = _open_sink(sink, copied, ordered)
-        watch_decoders = {t: parent.decoder(t) for t in watched}
+        watched = _open_sink(sink, inherited, ordered)
+        reader = _Reader(parent, set(externals) | set(watched) | copied_topics, externals, clock_topics,
+                         watched, copied_topics)
         previous: dict[str, Any] = {}
-        seen: set[int] = set()
         totals = {cls.name: 0.0 for cls in ordered}
         frames = 0
         last_frame, last_t = 0, 0
-        for group in _group_by_frame(parent.messages()):
-            frame = group[0].frame
-            if frame in seen:
-                raise PipelineError(f"{parent.path}: frame {frame} appears at two separate times; "
-                                    f"frames must be in time order")
-            seen.add(frame)
-            current: dict[str, Any] = {}
-            shown: dict[str, Any] = {}
-            t_ns = group[0].log_time
-            for m in group:
-                if m.topic in copied_topics:
-                    out.write_raw(m.topic, m.data, m.frame, m.log_time, m.publish_time)
-                if m.topic in externals and m.topic not in current:
-                    current[m.topic] = _decode(parent, externals[m.topic], decoders[m.topic], m)
-                    if m.topic in clock_topics:
-                        t_ns = m.log_time
-                if m.topic in watched and m.topic not in shown:
-                    decoded = current.get(m.topic)  # decoded once for the stages, shown as it is
-                    shown[m.topic] = decoded if decoded is not None else _decode(
-                        parent, watched[m.topic], watch_decoders[m.topic], m)
+        for item in reader:
+            frame, t_ns, current, shown = item.frame, item.t_ns, item.current, item.shown
+            for m in item.raw:
+                out.write_raw(m.topic, m.data, m.frame, m.log_time, m.publish_time)
             if not clock_topics & current.keys():
                 if sink is not None and shown:
                     sink.frame(frame, t_ns, shown)
@@ -186,7 +273,7 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
                         view[port.topic] = source[port.topic]
                 t0 = time.perf_counter()
                 states[name], result = instances[name].step(
-                    ctxs[name], states[name], FrameInputs(frame, t_ns, view, name))
+                    ctxs[name], states[name], FrameInputs(frame, t_ns, view, name, item.pixels))
                 dt_ms = (time.perf_counter() - t0) * 1e3
                 totals[name] += dt_ms
                 for port in cls.outputs:
@@ -210,10 +297,17 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
                 sink.frame(last_frame, last_t, final)
         wall = time.perf_counter() - started
         stage_ms = {n: (t / frames if frames else 0.0) for n, t in totals.items()}
-        out.add_metadata(provenance.RUN_SUMMARY, {
-            "frames": str(frames), "wall_s": f"{wall:.3f}",
-            "stage_ms_per_frame": json.dumps({k: round(v, 4) for k, v in stage_ms.items()}, sort_keys=True)})
-    return RunResult(Path(out_path), frames, wall, stage_ms, sorted(produced & set(parent.channels)))
+        incomplete = parent.recovery
+        summary = {"frames": str(frames), "wall_s": f"{wall:.3f}",
+                   "stage_ms_per_frame": json.dumps({k: round(v, 4) for k, v in stage_ms.items()},
+                                                    sort_keys=True)}
+        if incomplete:
+            # The parent was cut short or damaged: say so in the child, not only on the terminal.
+            summary["parent_incomplete"] = incomplete
+        out.add_metadata(provenance.RUN_SUMMARY, summary)
+    dropped = sorted(drop & set(parent.channels))
+    return RunResult(Path(out_path), frames, wall, stage_ms, sorted(produced & set(parent.channels)),
+                     dropped, incomplete)
 
 
 def _finish(ordered: list[type], instances: dict[str, Any], ctxs: dict[str, Any], states: dict[str, Any],
@@ -258,21 +352,28 @@ def _decode(parent: Recording, schema: type, decoder: Callable[[bytes], Any], m:
 
 
 def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type], params_of: dict[str, Any],
-                    command: str, stage_extra: dict[str, dict[str, str]]) -> None:
+                    command: str, stage_extra: dict[str, dict[str, str]], *, flat: bool, inherits: list[str],
+                    drop_stages: set[str]) -> None:
     out.add_metadata(provenance.RUN, provenance.run_record(command))
     parent_run = parent.metadata.get(provenance.RUN, {})
-    out.add_metadata(provenance.PARENT, {"path": str(parent.path), "sha256": parent.sha256(),
-                                         "command": parent_run.get("command", "")})
+    if flat:
+        out.add_metadata(provenance.PARENT, {"path": str(parent.path), "sha256": parent.sha256(),
+                                             "command": parent_run.get("command", ""), "layered": "0",
+                                             "complete": "1" if parent.complete else "0"})
+    else:
+        out.add_metadata(provenance.PARENT, parent_link(parent, out.path, inherits, parent_run.get("command", "")))
     rerun = {provenance.STAGE_PREFIX + cls.name for cls in ordered}
-    skip = {provenance.RUN, provenance.RUN_SUMMARY, provenance.PARENT} | rerun
+    gone = {provenance.STAGE_PREFIX + name for name in drop_stages}
+    skip = {provenance.RUN, provenance.RUN_SUMMARY, provenance.PARENT} | rerun | gone
     for name, data in parent.metadata.items():
-        if name not in skip:
+        if name not in skip and not name.startswith("pipeline.interrupted"):
             out.add_metadata(name, data)
     for cls in ordered:
         out.add_metadata(provenance.STAGE_PREFIX + cls.name,
                          provenance.stage_record(cls, params_of[cls.name], stage_extra.get(cls.name)))
     resolved: dict[str, Any] = {}
     attached: set[str] = set()
+    # A layered child reads its parent's attachments through the chain; a flat one carries copies.
     for att in parent.attachments():
         if att.name == provenance.CONFIG_ATTACHMENT:
             try:
@@ -280,8 +381,11 @@ def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type]
             except (json.JSONDecodeError, UnicodeDecodeError):
                 pass
         else:
-            out.add_attachment(att.name, att.media_type, att.data)
+            if flat:
+                out.add_attachment(att.name, att.media_type, att.data)
             attached.add(att.name)
+    for name in drop_stages:
+        resolved.pop(name, None)
     # The weights themselves, so the recording replays where only the recording is (architecture:
     # provenance); a stage's record names them by sha256.
     for name, extra in stage_extra.items():

@@ -9,7 +9,7 @@ golden tests, checkpoints and byte-for-byte replay cheap.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 from pipeline.errors import PipelineError
@@ -35,12 +35,14 @@ class Port:
 
 @dataclass(frozen=True)
 class FrameInputs:
-    """What a stage sees at one frame: its input messages (schema dataclasses) by topic."""
+    """What a stage sees at one frame: its input messages (schema dataclasses) by topic, and the
+    decoded pixels of its image inputs (decoded once per frame by the runner)."""
 
     frame: int
     timestamp: int
     messages: Mapping[str, Any]
     stage: str = ""
+    pixels: Mapping[str, Any] = field(default_factory=dict)
 
     def __getitem__(self, topic: str) -> Any:
         try:
@@ -50,6 +52,21 @@ class FrameInputs:
 
     def get(self, topic: str, default: Any = None) -> Any:
         return self.messages.get(topic, default)
+
+    def gray(self, topic: str) -> Any:
+        """The image on ``topic`` as read-only 8-bit grayscale (the runner's decode, or one made here
+        when a stage is stepped directly); a clear error naming the stage and frame if it does not
+        decode."""
+        gray = self.pixels.get(topic)
+        if gray is None:
+            from pipeline.images import decode_gray
+
+            image = self[topic]
+            gray = decode_gray(image.data)
+            if gray is None:
+                raise StageError(f"stage {self.stage}: the {image.format or 'unknown'} image at frame "
+                                 f"{self.frame} cannot be decoded")
+        return gray
 
 
 class Stage(Protocol):

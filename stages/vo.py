@@ -1,6 +1,6 @@
 """The ``vo`` stage: NeuroSLAM's scanline visual odometry over ``/camera/image``.
 
-The maths lives in ``stages.scanline_vo``; this adapter decodes the image, picks the ramp mode from the
+The maths lives in ``stages.scanline_vo``; this adapter reads the frame's pixels (decoded once by the runner), picks the ramp mode from the
 frame index (the frame index is the image's index in its source, as NeuroSLAM's ``KEY_POINT_SET``
 expects) and dead-reckons the pose the way NeuroSLAM's main loop does:
 ``yaw += dyaw; x += v cos(yaw); y += v sin(yaw); z += dz``.
@@ -11,9 +11,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import ClassVar
-
-import cv2
-import numpy as np
 
 from pipeline.stage import FrameInputs, Port, StageError
 from schemas import CompressedImage, Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
@@ -37,28 +34,6 @@ class VoState:
     yaw: float = 0.0
 
 
-_last_decoded: list[tuple[bytes, np.ndarray]] = []
-"""The last image decoded and its pixels: vo and vt read the same /camera/image message each frame, and
-the PNG decode (~2 ms) is the largest cost of a frame, so the second reader reuses the first's pixels.
-A memo of a pure function keyed by the bytes object itself (identity, then equality), so it cannot
-change a result; the array is read-only so no reader can alter what the other sees."""
-
-
-def decode_gray(image: CompressedImage, frame: int, stage: str = "vo") -> np.ndarray:
-    """The image as 8-bit grayscale, read-only; a clear error naming the stage and frame if it does not
-    decode."""
-    if _last_decoded:
-        data, gray = _last_decoded[0]
-        if data is image.data or data == image.data:
-            return gray
-    gray = cv2.imdecode(np.frombuffer(image.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
-    if gray is None:
-        raise StageError(f"stage {stage}: the {image.format or 'unknown'} image at frame {frame} cannot be decoded")
-    gray.flags.writeable = False
-    _last_decoded[:] = [(image.data, gray)]
-    return gray
-
-
 class VoStage:
     name: ClassVar[str] = "vo"
     VERSION: ClassVar[int] = 1
@@ -74,8 +49,7 @@ class VoStage:
 
     def step(self, ctx: svo.ScanlineVoParams, state: VoState, inputs: FrameInputs
              ) -> tuple[VoState, dict[str, object]]:
-        image: CompressedImage = inputs["/camera/image"]
-        gray = decode_gray(image, inputs.frame)
+        gray = inputs.gray("/camera/image")
         kernels, vo_state = state.kernels, state.vo
         if kernels is None or vo_state is None:
             try:

@@ -18,7 +18,6 @@ from pipeline.stage import FrameInputs, Port, StageError
 from schemas import CompressedImage, GcState, HdcState, VtMatch
 from stages import visual_templates as vtm
 from stages.cann import limit_blas_threads
-from stages.vo import decode_gray
 
 MATCH_TOPIC = "/vt/match"
 HDC_TOPIC = "/hdcn/state"
@@ -67,8 +66,7 @@ class VtStage:
 
     def step(self, ctx: vtm.VisualTemplateParams, state: VtState, inputs: FrameInputs
              ) -> tuple[VtState, dict[str, object]]:
-        image: CompressedImage = inputs["/camera/image"]
-        gray = decode_gray(image, inputs.frame, stage=self.name)
+        gray = inputs.gray("/camera/image")
         kernels, bank = state.kernels, state.bank
         if kernels is None or bank is None:
             try:

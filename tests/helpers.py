@@ -26,7 +26,19 @@ def write_folder(folder: Path, names: list[str], shape: tuple[int, int] = (270, 
 
 
 def channel_payloads(path: Path) -> dict[str, list[tuple[int, int, bytes]]]:
-    """(frame, log_time, bytes) of every message by topic, read straight from the MCAP file."""
+    """(frame, log_time, bytes) of every message by topic, as every command reads it: through the
+    recording's chain (a layered run's own channels plus those it inherits)."""
+    from pipeline.recording import Recording
+
+    out: dict[str, list[tuple[int, int, bytes]]] = {}
+    for m in Recording(path).messages():
+        out.setdefault(m.topic, []).append((m.frame, m.log_time, m.data))
+    return out
+
+
+def file_payloads(path: Path) -> dict[str, list[tuple[int, int, bytes]]]:
+    """(frame, log_time, bytes) of every message by topic, read straight from the one MCAP file with
+    mcap's own reader (no chain)."""
     from mcap.reader import make_reader
 
     out: dict[str, list[tuple[int, int, bytes]]] = {}

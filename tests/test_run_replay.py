@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from helpers import channel_payloads
+from helpers import channel_payloads, file_payloads
 
 from pipeline.cli import main
 from pipeline.errors import PipelineError
@@ -31,7 +32,7 @@ def _refused(args: list[str], pattern: str) -> str:
     return err
 
 
-def test_run_writes_outputs_provenance_and_copies_inputs(kitti_rec: Path, kitti_run: Path) -> None:
+def test_run_writes_outputs_provenance_and_layers_on_its_parent(kitti_rec: Path, kitti_run: Path) -> None:
     rec = Recording(kitti_run)
     assert set(rec.channels) == {"/camera/image", "/groundtruth/pose", "/vo/odometry", "/vo/pose", "/vo/timing"}
     assert rec.channels["/vo/odometry"].message_count == 160
@@ -43,7 +44,12 @@ def test_run_writes_outputs_provenance_and_copies_inputs(kitti_rec: Path, kitti_
     assert config["vo"]["fov_deg"] == 75.0
     parent = channel_payloads(kitti_rec)
     child = channel_payloads(kitti_run)
-    assert child["/camera/image"] == parent["/camera/image"]  # copied byte for byte
+    assert child["/camera/image"] == parent["/camera/image"]  # read through the chain, byte for byte
+    assert set(file_payloads(kitti_run)) == {"/vo/odometry", "/vo/pose", "/vo/timing"}  # the file: own only
+    link = rec.metadata["pipeline.parent"]
+    assert link["layered"] == "1" and link["relpath"] == os.path.relpath(kitti_rec, kitti_run.parent)
+    assert int(link["size"]) == kitti_rec.stat().st_size
+    assert json.loads(link["inherits"]) == ["/camera/image", "/groundtruth/pose"]
     # log_time and sequence are the sensor time and the frame index
     assert [(f, t) for f, t, _ in child["/vo/odometry"]] == [(f, t) for f, t, _ in parent["/camera/image"]]
 
@@ -108,7 +114,8 @@ def test_replay_missing_inputs_are_listed(kitti_run: Path, tmp_path: Path) -> No
             if topic != "/camera/image":
                 w.add_channel(topic, info.schema, message_encoding=info.message_encoding)
         for name, data in src.metadata.items():
-            w.add_metadata(name, data)
+            if name != "pipeline.parent":  # a self-contained file, not a layer over the run's parent
+                w.add_metadata(name, data)
         for m in src.messages():
             if m.topic != "/camera/image":
                 w.write_raw(m.topic, m.data, m.frame, m.log_time)
@@ -129,7 +136,10 @@ def test_outputs_are_not_clobbered(kitti_rec: Path, kitti_run: Path, tmp_path: P
 
 @pytest.mark.parametrize("keep", [0.5, 0.93])
 def test_truncated_recording_is_recovered(kitti_run: Path, tmp_path: Path, keep: float) -> None:
-    data = kitti_run.read_bytes()
+    flat = tmp_path / "flat.mcap"
+    code, _o, err = _cli("flatten", str(kitti_run), "-o", str(flat))
+    assert code == 0, err
+    data = flat.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * keep)])
     code, stdout, err = _cli("inspect", str(cut))
@@ -139,7 +149,7 @@ def test_truncated_recording_is_recovered(kitti_run: Path, tmp_path: Path, keep:
     assert m, err
     recovered, last = int(m.group(1)), int(m.group(2))
     assert 0 < recovered < 5 * 160 and 0 < last < 159
-    assert "INCOMPLETE" in stdout and "pipeline.stage.vo" not in stdout and "vo v1" in stdout
+    assert "partial" in stdout.splitlines()[0] and "pipeline.stage.vo" not in stdout and "vo v1" in stdout
     out = tmp_path / "replayed.mcap"
     code, stdout, err = _cli("replay", "--stage", "vo", str(cut), "-o", str(out))
     assert code == 0, err
@@ -184,14 +194,16 @@ def test_killed_writer_leaves_a_readable_partial_that_is_not_clobbered(tmp_path:
     for i in range(350):
         w.write("/x/timing", StageTiming(i, i, "x", float(i)), i, i)
     snapshot = tmp_path / "crashed.mcap"
-    snapshot.write_bytes(partial_path(out).read_bytes())  # what a SIGKILL now would leave
+    snapshot.write_bytes(w._tmp.path.read_bytes())  # what a SIGKILL now would leave
     rec = Recording(snapshot)
     assert rec.recovery is not None and "recovered" in rec.recovery
     frames = [m.frame for m in rec.messages(["/x/timing"])]
     assert frames == list(range(len(frames))) and len(frames) >= 300
-    # A new command refuses to overwrite what the interrupted one left behind.
-    with pytest.raises(PipelineError, match="left by an interrupted run"):
-        RecordingWriter(out)
+    # A second writer of the same output never shares the first one's temporary file.
+    other = RecordingWriter(out, force=True)
+    assert other._tmp.path != w._tmp.path and other._tmp.path.name.endswith(".partial")
+    other.abort()
+    assert not partial_path(out).exists()
     w.close()
     assert Recording(out).channels["/x/timing"].message_count == 350
 

@@ -1,0 +1,226 @@
+"""Exclusive, atomic output files: the one way every command writes what it produces.
+
+A writer never opens its final path. It creates a temporary file of its own beside it
+(``.NAME.<random>.partial``, ``O_CREAT | O_EXCL | O_NOFOLLOW``, so two writers never share one and a
+planted link is never written through), ``fsync``\\ s it and renames it over the final name. Every
+failure path removes that temporary file; only an interrupted recording keeps what it wrote, moved to
+``NAME.partial`` when that name is free. An output that is a symbolic link is refused, as is an
+existing one without ``--force``.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import re
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Any
+
+from pipeline.errors import PipelineError
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+class OutputExistsError(PipelineError):
+    pass
+
+
+def partial_path(path: Path) -> Path:
+    """Where an interrupted recording's data is kept (``NAME.partial``)."""
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+def check_sha256(value: str, what: str) -> str:
+    """A sha256 read from a file, before it becomes part of a path: exactly 64 lowercase hex digits."""
+    if not isinstance(value, str) or not _SHA256.fullmatch(value):
+        raise PipelineError(f"{what}: {value!r} is not a sha256 (64 hex digits); refusing to use it in a path")
+    return value
+
+
+def check_output(path: Path, force: bool) -> None:
+    """Refuse to clobber or to write through a link: an existing output, a link at its name, or the
+    partial file an interrupted run left behind (it holds everything that run recorded) need ``--force``;
+    a link is refused even then."""
+    path = Path(path)
+    if path.is_symlink():
+        raise OutputExistsError(f"{path} is a symbolic link; refusing to write through it (remove it or "
+                                f"choose another output)")
+    if path.is_dir():
+        raise OutputExistsError(f"{path} is a folder, not a file")
+    if path.exists() and not force:
+        raise OutputExistsError(f"{path} already exists; pass --force to overwrite it")
+    partial = partial_path(path)
+    if (partial.exists() or partial.is_symlink()) and not force:
+        raise OutputExistsError(f"{partial} exists, left by an interrupted run (`pipeline inspect` reads it); "
+                                f"move it away or pass --force to overwrite it")
+
+
+def os_error(path: Path, exc: OSError) -> PipelineError:
+    """One line for a failed write: a full disk, a file-size limit, a read-only folder."""
+    reason = {errno.ENOSPC: "the disk is full", errno.EFBIG: "the file-size limit was reached",
+              errno.EACCES: "permission denied", errno.EROFS: "the file system is read-only",
+              errno.EPERM: "permission denied"}.get(exc.errno or 0, exc.strerror or str(exc))
+    return PipelineError(f"cannot write {path}: {reason}")
+
+
+class TempFile:
+    """A temporary file of one writer beside ``final``; ``commit`` renames it, ``discard`` removes it."""
+
+    def __init__(self, final: Path, binary: bool = True) -> None:
+        self.final = Path(final)
+        folder = self.final.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise os_error(self.final, exc) from None
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        for _attempt in range(16):
+            tmp = folder / f".{self.final.name}.{secrets.token_hex(6)}.partial"
+            try:
+                fd = os.open(tmp, flags, 0o666)
+                break
+            except FileExistsError:
+                continue
+            except OSError as exc:
+                raise os_error(self.final, exc) from None
+        else:  # pragma: no cover - 16 collisions of 48 random bits
+            raise PipelineError(f"cannot create a temporary file beside {self.final}")
+        self.path = tmp
+        self.file: IO[Any] = os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""}))
+        self.done = False
+
+    def _sync_close(self) -> None:
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.file.close()
+
+    def commit(self) -> Path:
+        """fsync, then rename over the final name (a link there is replaced, never followed)."""
+        try:
+            self._sync_close()
+            if self.final.is_symlink():
+                raise OutputExistsError(f"{self.final} became a symbolic link while writing; refusing it")
+            os.replace(self.path, self.final)
+        except OSError as exc:
+            self.discard()
+            raise os_error(self.final, exc) from None
+        except BaseException:
+            self.discard()
+            raise
+        self.done = True
+        _sync_folder(self.final.parent)
+        return self.final
+
+    def keep_as_partial(self) -> Path:
+        """Keep what was written (an interrupted recording) as ``NAME.partial`` if that name is free,
+        else under the temporary name; returns where it is."""
+        try:
+            self._sync_close()
+        except (OSError, ValueError):
+            pass
+        self.done = True
+        target = partial_path(self.final)
+        try:
+            os.link(self.path, target)  # exclusive: never replaces another run's partial file
+        except OSError:
+            return self.path
+        self.path.unlink(missing_ok=True)
+        return target
+
+    def discard(self) -> None:
+        try:
+            self.file.close()
+        except (OSError, ValueError):
+            pass
+        self.path.unlink(missing_ok=True)
+        self.done = True
+
+
+def _sync_folder(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def remove_stale_partial(final: Path) -> None:
+    """After a forced write succeeded: the old interrupted run's partial file is superseded (a link
+    there is removed, never followed)."""
+    partial_path(final).unlink(missing_ok=True)
+
+
+@contextmanager
+def atomic_output(path: Path, *, force: bool = False, binary: bool = False, checked: bool = False
+                  ) -> Iterator[IO[Any]]:
+    """Write ``path`` all at once or not at all: yields the temporary file; on any error it is removed."""
+    path = Path(path)
+    if not checked:
+        check_output(path, force)
+    tmp = TempFile(path, binary=binary)
+    try:
+        yield tmp.file
+    except OSError as exc:
+        tmp.discard()
+        raise os_error(path, exc) from None
+    except BaseException:
+        tmp.discard()
+        raise
+    tmp.commit()
+    if force:
+        remove_stale_partial(path)
+
+
+def write_bytes(path: Path, data: bytes, *, force: bool = False) -> Path:
+    with atomic_output(path, force=force, binary=True) as f:
+        f.write(data)
+    return Path(path)
+
+
+def write_text(path: Path, text: str, *, force: bool = False) -> Path:
+    with atomic_output(path, force=force) as f:
+        f.write(text)
+    return Path(path)
+
+
+@contextmanager
+def atomic_outputs(paths: list[Path], *, force: bool = False) -> Iterator[list[IO[Any]]]:
+    """Several outputs that appear together or not at all (eval's --json, --export-tum files): all
+    are checked first, written to temporary files, and renamed only when every one was written."""
+    for p in paths:
+        check_output(p, force)
+    temps: list[TempFile] = []
+    try:
+        for p in paths:
+            temps.append(TempFile(p, binary=False))
+        yield [t.file for t in temps]
+        for t in temps:
+            t._sync_close()
+    except OSError as exc:
+        for t in temps:
+            t.discard()
+        raise os_error(paths[len(temps) - 1] if temps else paths[0], exc) from None
+    except BaseException:
+        for t in temps:
+            t.discard()
+        raise
+    for t in temps:
+        if t.final.is_symlink():
+            for u in temps:
+                u.path.unlink(missing_ok=True)
+            raise OutputExistsError(f"{t.final} became a symbolic link while writing; refusing it")
+    for t in temps:
+        os.replace(t.path, t.final)
+        t.done = True
+    if force:
+        for p in paths:
+            remove_stale_partial(p)
