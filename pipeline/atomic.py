@@ -94,6 +94,13 @@ class TempFile:
         self.done = False
 
     def _sync_close(self) -> None:
+        if self.file.closed:  # written by another library (rerun's file sink) through the path
+            fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            return
         self.file.flush()
         os.fsync(self.file.fileno())
         self.file.close()
@@ -224,3 +231,12 @@ def atomic_outputs(paths: list[Path], *, force: bool = False) -> Iterator[list[I
     if force:
         for p in paths:
             remove_stale_partial(p)
+
+
+def write_texts(items: list[tuple[Path, str]], *, force: bool = False) -> list[Path]:
+    """Several text files that appear together or not at all (checked first, then written)."""
+    paths = [Path(p) for p, _ in items]
+    with atomic_outputs(paths, force=force) as files:
+        for f, (_p, text) in zip(files, items):
+            f.write(text)
+    return paths

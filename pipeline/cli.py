@@ -122,7 +122,7 @@ def ingest(source: Path | None, output: Path | None, times: Path | None, fps: fl
         raise PipelineError(f"preset {preset}: unknown [ingest] keys {', '.join(sorted(set(defaults) - known))}")
     opts = IngestOptions(times=times, fps=fps if fps is not None else defaults.get("fps"), gt=gt,
                          gt_format=gt_format or (defaults.get("gt_format") if gt else None), topic=topic,
-                         skip_bad=skip_bad, every=every or int(defaults.get("every", 1)), odometry=odometry,
+                         skip_bad=skip_bad, every=every if every is not None else int(defaults.get("every", 1)), odometry=odometry,
                          odometry_format=odometry_format, odometry_scale=odometry_scale, odometry_yaw=odometry_yaw,
                          odometry_axes=odometry_axes)
     named = source if source is not None else odometry
@@ -226,8 +226,7 @@ def run(recording: Path, output: Path | None, stage_list: str, preset: str | Non
         result = run_stages(rec, output, staged, command=_command_line(), force=force, progress=bar, sink=sink,
                             flat=flat)
     _report(result)
-    if result.parent_incomplete:
-        click.echo(f"warning: {result.parent_incomplete} (recorded in {result.path})", err=True)
+    _warn_recovery(rec)  # damage met while reading is said once more, after the run
     if sink is not None:
         sink.linger()
 
@@ -288,6 +287,7 @@ def replay(recording: Path, stage_name: str, sets: tuple[str, ...], output: Path
                            command=_command_line(), progress=bar, sink=sink,
                            note=lambda text: click.echo(text, err=True))
     _report(result.run)
+    _warn_recovery(rec)
     if sink is not None:
         sink.linger()
     new = Recording(result.path)
@@ -400,7 +400,9 @@ def inspect(recording: Path, parent: Path | None, strict: bool) -> None:
                 click.echo(f"  {_printable(k)}: {_printable(v)}")
     others = [k for k in rec.metadata if not k.startswith("pipeline.")]
     for k in others:
-        click.echo(f"\nmetadata {_printable(k)}: {_printable(rec.metadata[k])}")
+        click.echo(f"\nmetadata {_printable(k)}:")
+        for key, value in rec.metadata[k].items():
+            click.echo(f"  {_printable(key)}: {_printable(value)}")
     atts = rec.attachments()
     if atts:
         click.echo("\nattachments:")

@@ -14,6 +14,7 @@ frame (indices 0..N-1, times from the file). Running ``vo`` on the recording lat
 from __future__ import annotations
 
 import hashlib
+import zlib
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ from pipeline.sources import groundtruth as gtio
 from pipeline.sources import odometry as odio
 from pipeline.sources.bag import iter_bag
 from pipeline.sources.folder import iter_files, list_images
-from pipeline.sources.timestamps import read_times, times_from_fps, times_from_names
+from pipeline.sources.timestamps import check_fps, check_time_ns, read_times, times_from_fps, times_from_names
 from pipeline.sources.video import VIDEO_SUFFIXES, iter_video
 from schemas import CompressedImage, Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
 
@@ -80,10 +81,33 @@ class IngestResult:
     warnings: list[str] = field(default_factory=list)
 
 
+def _png_damage(data: bytes) -> str | None:
+    """Why a PNG's chunk structure is broken (a chunk CRC, a cut chunk), checked here so that libpng
+    never sees it (libpng prints its own lines on stderr)."""
+    pos = 8
+    while pos + 12 <= len(data):
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        end = pos + 12 + length
+        if end > len(data):
+            return f"truncated PNG (chunk {kind.decode('latin-1')!r} is cut short)"
+        crc = int.from_bytes(data[end - 4:end], "big")
+        if zlib.crc32(data[pos + 4:end - 4]) != crc:
+            return f"corrupt PNG (chunk {kind.decode('latin-1')!r} fails its CRC)"
+        if kind == b"IEND":
+            return None
+        pos = end
+    return "truncated PNG (no IEND chunk)"
+
+
 def image_size(data: bytes, fmt: str) -> tuple[int, int] | str:
     """(height, width) of a decodable image, or why it is not one."""
-    if fmt == "png" and b"IEND" not in data[-16:]:
-        return "truncated PNG (no IEND chunk)"
+    if not data:
+        return fmt if fmt.startswith("unreadable") else "empty file"
+    if fmt == "png":
+        damage = _png_damage(data)
+        if damage is not None:
+            return damage
     if fmt == "jpeg" and b"\xff\xd9" not in data[-16:]:
         return "truncated JPEG (no end-of-image marker)"
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
@@ -110,7 +134,7 @@ def _folder_frames(folder: Path, opts: IngestOptions) -> tuple[str, Iterator[Sou
                 raise PipelineError(f"{times.path} has {len(times.times_ns)} timestamps but {folder} "
                                     f"has {len(paths)} images")
             stamps, source = times.times_ns, f"times file {times.path.name}"
-        elif opts.fps:
+        elif opts.fps is not None:
             stamps, source = times_from_fps(len(paths), opts.fps), f"--fps {opts.fps:g}"
         else:
             named = times_from_names([p.stem for p in paths])
@@ -123,7 +147,8 @@ def _folder_frames(folder: Path, opts: IngestOptions) -> tuple[str, Iterator[Sou
                                     f"{paths[-1].name}), frame numbers rather than times in seconds (TUM names "
                                     f"such as 1305031102.175304.png are times): {hint}")
             stamps, source = named, "numeric file names"
-    frames = (SourceFrame(f.index, f.name, f.data, f.format, stamps[f.index]) for f in iter_files(paths))
+    frames = (SourceFrame(f.index, f.name, f.data, f.format, stamps[f.index])
+              for f in iter_files(paths, opts.skip_bad))
     return source, frames, len(paths)
 
 
@@ -140,7 +165,7 @@ def _retime(frames: Iterator[SourceFrame], opts: IngestOptions, default_fps: flo
                 yield SourceFrame(f.index, f.name, f.data, f.format, times[f.index])
 
         return f"times file {Path(opts.times).name}", from_file()
-    fps = opts.fps or 0.0
+    fps = check_fps(opts.fps) if opts.fps is not None else 0.0
     if fps:
         return f"--fps {fps:g}", (SourceFrame(f.index, f.name, f.data, f.format, round(f.index * 1e9 / fps))
                                   for f in frames)
@@ -189,7 +214,7 @@ def _read_track(source: Path | None, opts: IngestOptions) -> odio.PlanarTrack:
         return track  # with images, KITTI pose i belongs to image i
     if opts.times:
         return odio.with_times(track, read_times(opts.times).times_ns, f"times file {Path(opts.times).name}")
-    if opts.fps:
+    if opts.fps is not None:
         return odio.with_times(track, times_from_fps(len(track), opts.fps), f"--fps {opts.fps:g}")
     raise PipelineError(f"{opts.odometry}: KITTI poses have no times: pass --times FILE (KITTI times.txt, one "
                         f"line per pose) or --fps RATE (e.g. --fps 10)")
@@ -327,6 +352,7 @@ def ingest(source: Path | None, out_path: Path, opts: IngestOptions, *, force: b
         return _ingest_odometry_only(out_path, opts, force, command, progress)
     source = Path(source)
     total: int | None = None
+    video_notes: list[str] = []
     if source.is_dir():
         kind = "image_folder"
         time_source, frames, total = _folder_frames(source, opts)
@@ -338,7 +364,7 @@ def ingest(source: Path | None, out_path: Path, opts: IngestOptions, *, force: b
         time_source, frames = _retime(frames, opts, 0.0, f"message stamps of {topic}")
     elif source.suffix.lower() in VIDEO_SUFFIXES:
         kind = "video"
-        fps, frames = iter_video(source)
+        fps, frames = iter_video(source, video_notes)
         time_source, frames = _retime(frames, opts, fps, "video container stamps")
     elif source.exists():
         raise PipelineError(f"{source}: not a folder, an .mcap bag or a video ({', '.join(VIDEO_SUFFIXES)})")
@@ -381,6 +407,7 @@ def ingest(source: Path | None, out_path: Path, opts: IngestOptions, *, force: b
                 raise PipelineError(f"mixed image sizes: {first_name} is {result.width}x{result.height}, "
                                     f"{f.name} (frame {f.index}) is {size[1]}x{size[0]}")
             assert f.t_ns is not None
+            check_time_ns(f.t_ns, f"{f.name} (frame {f.index}, {time_source})")
             if last_t is not None and f.t_ns <= last_t:
                 word = "duplicate" if f.t_ns == last_t else "decreasing"
                 raise PipelineError(f"{word} timestamps: {f.name} (frame {f.index}) at {f.t_ns / 1e9:.9f} s "
@@ -408,7 +435,7 @@ def ingest(source: Path | None, out_path: Path, opts: IngestOptions, *, force: b
                                 f"{first_t / 1e9:.6f} .. {last_t / 1e9:.6f} s ({time_source}): no image time "
                                 f"falls inside the odometry (are both on the same clock?)")
         result.gt_frames, result.odometry_frames = w.gt_frames, w.odometry_frames
-        result.warnings = w.warnings()
+        result.warnings = video_notes + w.warnings()
         if track is not None and w.odometry_frames < result.frames:
             result.warnings.append(f"{track.path} covers {track.time_range()}: {result.frames - w.odometry_frames} "
                                    f"of {result.frames} images fall outside it and have no odometry")

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -80,7 +79,7 @@ def _span(poses: Any, by_frame: bool) -> str:
 def _check_options(gt: Path | None, gt_format: str | None, gt_times: Path | None, max_diff: float,
                    outputs: list[tuple[str, Path | None]], export_tum: Path | None, plot_path: Path | None,
                    force: bool) -> None:
-    from pipeline.recording import check_output
+    from pipeline.atomic import check_output
 
     if gt is None and (gt_format or gt_times):
         raise PipelineError(f"{'--gt-format' if gt_format else '--gt-times'} needs --gt FILE")
@@ -102,13 +101,6 @@ def _check_options(gt: Path | None, gt_format: str | None, gt_times: Path | None
         check_plot_path(plot_path)
     if export_tum is not None and export_tum.exists() and not export_tum.is_dir():
         raise PipelineError(f"--export-tum {export_tum}: exists and is not a folder")
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 @click.command("eval")
@@ -202,11 +194,12 @@ def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None,
     if align == "se3":
         click.echo("note: --align se3 keeps each estimate's own units (VO's trans_v has no metric scale), "
                    "so its errors are in those units, not metres", err=True)
+    # --json and --export-tum are written together or not at all (pipeline.atomic).
+    written = [(json_path, json.dumps([r.as_json() for r in rows], indent=2, allow_nan=False) + "\n")
+               ] if json_path is not None else []
+    _export(export_tum, exports, force, written)
     if json_path is not None:
-        _atomic_write(json_path, json.dumps([r.as_json() for r in rows], indent=2, allow_nan=False) + "\n")
         click.echo(f"wrote {json_path}: {len(rows)} rows", err=True)
-    if export_tum is not None:
-        _export(export_tum, exports, force)
     if plot_path is not None:
         _plot(plot_path, plotted, align)
 
@@ -238,24 +231,32 @@ def _print_table(rows: list[Row], align: str, max_diff: float) -> None:
         click.echo("  ".join(cells).rstrip())
 
 
-def _export(folder: Path, exports: list[tuple[str, Any]], force: bool) -> None:
-    from pipeline.recording import check_output
+def _export(folder: Path | None, exports: list[tuple[str, Any]], force: bool,
+            written: list[tuple[Path, str]]) -> None:
+    import io
+
+    from pipeline.atomic import write_texts
     from pipeline.trajectories import write_tum
 
-    folder.mkdir(parents=True, exist_ok=True)
-    for name, _poses in exports:
+    files = list(written)
+    if folder is not None:
         try:
-            check_output(folder / name, force)
-        except PipelineError as exc:
-            raise PipelineError(f"--export-tum: {exc}") from None
-    for name, poses in exports:
-        target = folder / name
-        tmp = target.with_name(target.name + ".partial")
-        with open(tmp, "w") as f:
-            write_tum(f, poses)
-        os.replace(tmp, target)
-    click.echo(f"wrote {len(exports)} TUM trajectories to {folder} (evo: evo_ape tum RUN.groundtruth.tum "
-               f"RUN.vo.tum -as)", err=True)
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise PipelineError(f"--export-tum {folder}: {exc.strerror or exc}") from None
+        for name, poses in exports:
+            text = io.StringIO()
+            write_tum(text, poses)
+            files.append((folder / name, text.getvalue()))
+    if not files:
+        return
+    try:
+        write_texts(files, force=force)
+    except PipelineError as exc:
+        raise PipelineError(f"{'--export-tum' if folder is not None else '--json'}: {exc}") from None
+    if folder is not None:
+        click.echo(f"wrote {len(exports)} TUM trajectories to {folder} (evo: evo_ape tum RUN.groundtruth.tum "
+                   f"RUN.vo.tum -as)", err=True)
 
 
 def _plot(path: Path, plotted: list[tuple[int, str, str, Any]], align: str) -> None:

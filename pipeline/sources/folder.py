@@ -41,10 +41,16 @@ def list_images(folder: Path) -> list[Path]:
     return images
 
 
-def iter_files(paths: list[Path]) -> Iterator[SourceFrame]:
+def iter_files(paths: list[Path], skip_unreadable: bool = False) -> Iterator[SourceFrame]:
+    """The files' bytes in order. An unreadable file is an error, or with ``skip_unreadable`` a frame
+    with no bytes (``pipeline.ingest`` then records it as skipped, with the reason in ``format``)."""
     for index, path in enumerate(paths):
         try:
             data = path.read_bytes()
         except OSError as exc:
-            raise PipelineError(f"{path}: cannot read ({exc.strerror or exc})") from None
+            if skip_unreadable:
+                yield SourceFrame(index, path.name, b"", f"unreadable ({exc.strerror or exc})")
+                continue
+            raise PipelineError(f"{path}: cannot read ({exc.strerror or exc}); pass --skip-bad to leave it "
+                                f"out") from None
         yield SourceFrame(index, path.name, data, image_format(data, path))

@@ -44,12 +44,25 @@ def _floats(path: Path, number: int, parts: list[str]) -> list[float]:
     return values
 
 
+ROTATION_TOLERANCE = 1e-3
+"""Largest |R^T R - I| entry of a pose's rotation (KITTI's matrices are orthonormal to ~1e-6)."""
+
+
+def check_rotation(r: np.ndarray, where: str) -> None:
+    """A 3x3 block that is a proper rotation (orthonormal, determinant +1), else one line naming it."""
+    err = float(np.max(np.abs(r.T @ r - np.eye(3))))
+    if not err <= ROTATION_TOLERANCE or not np.linalg.det(r) > 0:
+        raise PipelineError(f"{where}: the 3x3 block is not a rotation (|R^T R - I| up to {err:.3g}, "
+                            f"det {np.linalg.det(r):.3g}); a KITTI pose is [R|t] with R orthonormal")
+
+
 def read_kitti(path: Path) -> np.ndarray:
     """N x 7 array (x, y, z, qx, qy, qz, qw) from KITTI's 3x4 row-major [R|t] per line."""
     rows = _rows(path, 12, "KITTI pose")
     out = np.empty((len(rows), 7))
     for i, parts in enumerate(rows):
         m = np.array(_floats(path, i + 1, parts)).reshape(3, 4)
+        check_rotation(m[:, :3], f"{path}: pose {i + 1}")
         out[i, :3] = m[:, 3]
         out[i, 3:] = matrix_to_quat(m[:, :3])
     return out

@@ -58,7 +58,8 @@ import numpy as np
 
 from pipeline.errors import PipelineError
 from pipeline.rotations import quat_to_matrix
-from pipeline.sources.timestamps import parse_seconds
+from pipeline.sources.groundtruth import check_rotation
+from pipeline.sources.timestamps import check_time_ns, parse_seconds
 from schemas import Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
 
 ODOMETRY_FORMATS = ("tum", "kitti", "csv")
@@ -153,7 +154,7 @@ def _times(path: Path, numbers: list[int], texts: list[str]) -> np.ndarray:
         t = parse_seconds(text)
         if t is None:
             raise PipelineError(f"{path}:{number}: {text!r} is not a time in seconds (column t)")
-        times[i] = t
+        times[i] = check_time_ns(t, f"{path}:{number}")
     bad = np.flatnonzero(np.diff(times) <= 0)
     if bad.size:
         i = int(bad[0])
@@ -203,6 +204,8 @@ def read_kitti(path: Path, axes: str) -> PlanarTrack:
     """KITTI poses, without times (pose i belongs to image i until ``with_times`` gives them times)."""
     numbers, rows = _rows(path, _lines(path), _KITTI_COLUMNS, "KITTI odometry", None)
     m = np.array([_numbers(path, n, r, _KITTI_COLUMNS) for n, r in zip(numbers, rows)]).reshape(-1, 3, 4)
+    for n, pose in zip(numbers, m):
+        check_rotation(pose[:, :3], f"{path}:{n}")
     return PlanarTrack(Path(path), "kitti", axes, None, planar(m[:, :, :3], m[:, :, 3], axes, path, numbers),
                        "one pose per image")
 

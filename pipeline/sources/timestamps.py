@@ -9,6 +9,19 @@ from pathlib import Path
 from pipeline.errors import PipelineError
 
 _NS = Decimal(1_000_000_000)
+MAX_NS = (1 << 63) - 1
+"""Largest time a recording holds (MCAP stores unsigned 64-bit ns; we keep to the signed range, year
+2262), and the smallest is 0: a time outside is an error naming where it came from."""
+
+
+def check_time_ns(t_ns: int, where: str) -> int:
+    """``t_ns`` if a recording can hold it; else one line naming ``where`` (file:line, option)."""
+    if t_ns < 0:
+        raise PipelineError(f"{where}: time {t_ns / 1e9:.9g} s is negative; recordings hold times from 0 s")
+    if t_ns > MAX_NS:
+        raise PipelineError(f"{where}: time {t_ns / 1e9:.6g} s is beyond what a recording holds "
+                            f"({MAX_NS / 1e9:.6g} s, the year 2262)")
+    return t_ns
 
 
 def seconds_to_ns(text: str) -> int:
@@ -52,7 +65,7 @@ def read_times(path: Path) -> TimesFile:
         if t is None or len(parts) > 2:
             raise PipelineError(f"{path}:{number}: expected 'SECONDS' (KITTI times.txt) or "
                                 f"'SECONDS PATH' (TUM rgb.txt), got {text[:60]!r}")
-        times.append(t)
+        times.append(check_time_ns(t, f"{path}:{number}"))
         if len(parts) == 2:
             images.append(parts[1])
     if not times:
@@ -69,11 +82,24 @@ def times_from_names(stems: list[str]) -> list[int] | None:
         t = parse_seconds(stem)
         if t is None:
             return None
-        out.append(t)
+        out.append(check_time_ns(t, f"image name {stem}"))
     return out
 
 
+def check_fps(fps: float) -> float:
+    """A frame rate that gives every frame a distinct time a recording can hold (0 and below, NaN and
+    rates so low that times overflow are refused by ``times_from_fps``)."""
+    if not (fps > 0 and fps < float("inf")):
+        raise PipelineError(f"--fps must be a positive number of frames per second, got {fps:g}")
+    return fps
+
+
 def times_from_fps(count: int, fps: float) -> list[int]:
-    if not fps > 0:
-        raise PipelineError(f"--fps must be positive, got {fps}")
+    check_fps(fps)
+    if fps > 1e9:
+        raise PipelineError(f"--fps {fps:g}: more than one frame per nanosecond gives frames equal times")
+    last = (count - 1) * 1e9 / fps if count else 0.0
+    if last > MAX_NS:
+        raise PipelineError(f"--fps {fps:g}: frame {count - 1} would be at {last / 1e9:.3g} s, beyond what a "
+                            f"recording holds ({MAX_NS / 1e9:.3g} s)")
     return [round(i * 1e9 / fps) for i in range(count)]

@@ -22,12 +22,16 @@ def encode_png(image: np.ndarray, where: str) -> bytes:
     return buf.tobytes()
 
 
-def iter_video(path: Path) -> tuple[float, Iterator[SourceFrame]]:
-    """(the container's frame rate or 0, frames with the container's stamps when it has them)."""
+def iter_video(path: Path, notes: list[str] | None = None) -> tuple[float, Iterator[SourceFrame]]:
+    """(the container's frame rate or 0, frames with the container's stamps when it has them).
+
+    A video that ends before the frame count its container announces (a cut file) adds a warning to
+    ``notes`` once the frames are read."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise PipelineError(f"{path}: OpenCV cannot open this video")
     fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    announced = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
 
     def frames() -> Iterator[SourceFrame]:
         index = 0
@@ -45,5 +49,8 @@ def iter_video(path: Path) -> tuple[float, Iterator[SourceFrame]]:
             cap.release()
         if index == 0:
             raise PipelineError(f"{path}: the video has no frames OpenCV can decode")
+        if notes is not None and announced > index:
+            notes.append(f"{path}: the container announces {announced} frames but only {index} decode "
+                         f"(the file is cut short or damaged); recorded those {index}")
 
     return fps, frames()

@@ -30,11 +30,10 @@ def _quiet_rerun() -> None:
 
 def check_outputs(spec: VizSpec, force: bool) -> None:
     """Refuse to overwrite an existing .rrd without ``--force``, before a run starts."""
-    from pipeline.recording import check_output
+    from pipeline.atomic import check_output
 
     for path in spec.save_paths():
         check_output(path, force)
-        path.parent.mkdir(parents=True, exist_ok=True)
 
 
 def live_sink(spec: VizSpec, name: str, warn: Callable[[str], None], force: bool = False) -> Any:
@@ -64,8 +63,10 @@ def view_recordings(paths: list[Path], spec: VizSpec, warn: Callable[[str], None
                          required=True)
     if stream is None:
         raise PipelineError("nothing to show the recordings on")
+    painted = False
     try:
         result = paint_recordings(paths, stream, warn)
+        painted = True
     finally:
-        stream.close(warn)
+        stream.close(warn, commit=painted)  # a failed view keeps the old .rrd, leaves no stub
     return result

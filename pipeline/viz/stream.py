@@ -59,10 +59,14 @@ class Stream:
     rec: Any
     targets: list[str] = field(default_factory=list)
     serving: str = ""
+    saves: list[Any] = field(default_factory=list)
+    """Temporary files (``pipeline.atomic.TempFile``) the file sinks write; renamed over the
+    ``save=`` names only when the painting succeeded, so a failed view never replaces a good .rrd."""
     _closed: bool = False
 
-    def close(self, warn: Warn, timeout_s: float = 10.0) -> None:
-        """Flush and disconnect; a viewer that went away meanwhile is one warning, not a failure."""
+    def close(self, warn: Warn, timeout_s: float = 10.0, commit: bool = True) -> None:
+        """Flush and disconnect; a viewer that went away meanwhile is one warning, not a failure.
+        ``commit=False`` (the painting failed): saved files are discarded, the old ones kept."""
         if self._closed:
             return
         self._closed = True
@@ -70,8 +74,13 @@ class Stream:
             self.rec.flush(timeout_sec=timeout_s)
         except Exception as exc:  # noqa: BLE001 - rerun raises RuntimeError for any sink trouble
             warn(f"viewer: not everything reached {', '.join(self.targets)} ({_one_line(exc)})")
-        if not self.serving:
+        if not self.serving or self.saves:
             self.rec.disconnect()
+        for tmp in self.saves:
+            if commit:
+                tmp.commit()
+            else:
+                tmp.discard()
 
     def linger(self, warn: Warn) -> None:
         """``serve``: keep the server (it buffers the run) until Ctrl-C, when there is a terminal to ask."""
@@ -112,10 +121,11 @@ def open_stream(spec: VizSpec, rec_id: str, warn: Warn, *, required: bool = Fals
     rec.set_log_tick_enabled(False)
     sinks: list[Any] = []
     names: list[str] = []
+    saves: list[Any] = []
     serving = ""
     for target in spec.targets:
         try:
-            sink, name = _sink(target, rec)
+            sink, name = _sink(target, rec, saves)
         except _Unavailable as exc:
             if required:
                 raise PipelineError(str(exc)) from None
@@ -130,22 +140,30 @@ def open_stream(spec: VizSpec, rec_id: str, warn: Warn, *, required: bool = Fals
     try:
         rec.set_sinks(*sinks)
     except Exception as exc:  # noqa: BLE001 - rerun raises RuntimeError (unwritable file, ...)
+        for tmp in saves:
+            tmp.discard()
         if required:
             raise PipelineError(f"viewer: {_one_line(exc)}") from None
         warn(f"viewer: {_one_line(exc)}; going on without it")
         return None
     if serving:
         print(f"viewer: serving at {serving} (open it with `rerun --connect {serving}`)", file=sys.stderr)
-    return Stream(rec, names, serving)
+    return Stream(rec, names, serving, saves)
 
 
 class _Unavailable(Exception):
     pass
 
 
-def _sink(target: Target, rec: Any) -> tuple[Any, str]:
+def _sink(target: Target, rec: Any, saves: list[Any]) -> tuple[Any, str]:
     if target.kind == "save":
-        return rr.FileSink(str(target.value)), target.value
+        from pipeline.atomic import TempFile
+
+        # rerun writes the file it is given in place: give it an exclusive temporary file of ours.
+        tmp = TempFile(Path(target.value))
+        tmp.file.close()
+        saves.append(tmp)
+        return rr.FileSink(str(tmp.path)), target.value
     if target.kind == "connect":
         why = reachable(target.value)
         if why is not None:
