@@ -40,7 +40,27 @@ def _numeric(flat: dict[str, object]) -> dict[str, float]:
 
 
 def _by_frame(rec: Recording, topic: str) -> dict[int, bytes]:
-    return {m.frame: m.data for m in rec.messages([topic])}
+    out = {m.frame: m.data for m in rec.messages([topic])}
+    if rec.channels[topic].schema_name == "pipeline.ExpmapGraph":
+        out = _as_deltas(rec, topic, out)
+    return out
+
+
+def _as_deltas(rec: Recording, topic: str, by_frame: dict[int, bytes]) -> dict[int, bytes]:
+    """Map snapshots as a run records them now (deltas, ``pipeline.expmap_deltas``), so that an old
+    recording's whole snapshots compare with a new replay's byte for byte."""
+    from pipeline.expmap_deltas import GraphDeltaEncoder
+    from schemas import ExpmapGraph
+
+    decode = rec.decoder(topic)
+    try:
+        msgs = {f: codec.from_proto(ExpmapGraph, decode(d)) for f, d in sorted(by_frame.items())}
+    except Exception as exc:  # a corrupt message is the file's fault: one line naming it
+        raise PipelineError(f"{rec.path}: {topic}: a message does not decode ({type(exc).__name__})") from None
+    if all(m.delta or m.final for m in msgs.values()):
+        return by_frame
+    enc = GraphDeltaEncoder()
+    return {f: codec.encode(enc.encode(m)) for f, m in msgs.items()}
 
 
 def ring_periods(rec: Recording, topic: str) -> dict[str, float]:

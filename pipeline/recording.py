@@ -412,12 +412,16 @@ class McapFile:
 
     def sha256(self) -> str:
         if self._sha256 is None:
-            h = hashlib.sha256()
-            with open(self.path, "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-            self._sha256 = h.hexdigest()
+            self._sha256 = _file_sha256(self.path)
         return self._sha256
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def parent_link(parent: Recording, child_path: Path, inherits: Iterable[str], command: str) -> dict[str, str]:
@@ -474,10 +478,12 @@ class Recording:
         if str(size) != link.get("size"):
             raise PipelineError(f"{self.path}: its parent {where} has changed ({size} bytes, recorded "
                                 f"{link.get('size')}){hint}")
-        rec = Recording(where, strict=self.strict)
-        if rec.sha256() != link.get("sha256"):
-            raise PipelineError(f"{self.path}: its parent {where} has changed (sha256 {rec.sha256()[:12]}, "
+        sha = _file_sha256(where)
+        if sha != link.get("sha256"):
+            raise PipelineError(f"{self.path}: its parent {where} has changed (sha256 {sha[:12]}, "
                                 f"recorded {link.get('sha256', '')[:12]}){hint}")
+        rec = Recording(where, strict=self.strict)
+        rec.file._sha256 = sha
         return rec
 
     # -- the chain -------------------------------------------------------------------------

@@ -22,11 +22,12 @@ from typing import Any, Protocol
 from pipeline import codec, provenance, registry
 from pipeline.config import params_dict
 from pipeline.errors import PipelineError
+from pipeline.expmap_deltas import GraphDeltaEncoder
 from pipeline.images import decode_gray
 from pipeline.recording import RawMessage, Recording, RecordingWriter, in_chain, parent_link
 from pipeline.stage import FrameInputs, StageError
 from pipeline.topics import timing as timing_topic
-from schemas import ALL_SCHEMAS, CompressedImage, StageTiming
+from schemas import ALL_SCHEMAS, CompressedImage, ExpmapGraph, StageTiming
 
 ProgressFn = Callable[[int], None]
 _SCHEMA_BY_NAME = {cls.PROTO_NAME: cls for cls in ALL_SCHEMAS}
@@ -245,6 +246,9 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
                         inherits=[i.topic for i in inherited], drop_stages=drop_stages)
 
         copied_topics = {info.topic for info in copied}
+        # Map snapshots are recorded as what changed (linear growth); readers rebuild full graphs.
+        encoders = {p.topic: GraphDeltaEncoder() for cls in ordered for p in cls.outputs if p.schema is ExpmapGraph}
+        write = _encoded_writer(out, encoders)
         watched = _open_sink(sink, inherited, ordered)
         reader = _Reader(parent, set(externals) | set(watched) | copied_topics, externals, clock_topics,
                          watched, copied_topics)
@@ -278,7 +282,7 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
                 totals[name] += dt_ms
                 for port in cls.outputs:
                     if port.topic in result:
-                        out.write(port.topic, result[port.topic], frame, t_ns)
+                        write(port.topic, result[port.topic], frame, t_ns)
                 outputs_now.update(result)
                 timing = StageTiming(frame, t_ns, name, dt_ms)
                 out.write(timing_topic(name), timing, frame, t_ns)
@@ -292,7 +296,7 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
             if progress is not None:
                 progress(1)
         if frames:
-            final = _finish(ordered, instances, ctxs, states, out, last_frame, last_t, totals)
+            final = _finish(ordered, instances, ctxs, states, write, last_frame, last_t, totals)
             if sink is not None and final:
                 sink.frame(last_frame, last_t, final)
         wall = time.perf_counter() - started
@@ -310,8 +314,17 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
                      dropped, incomplete)
 
 
+def _encoded_writer(out: RecordingWriter, encoders: dict[str, GraphDeltaEncoder]
+                    ) -> Callable[[str, Any, int, int], None]:
+    def write(topic: str, msg: Any, frame: int, t_ns: int) -> None:
+        enc = encoders.get(topic)
+        out.write(topic, enc.encode(msg) if enc is not None else msg, frame, t_ns)
+    return write
+
+
 def _finish(ordered: list[type], instances: dict[str, Any], ctxs: dict[str, Any], states: dict[str, Any],
-            out: RecordingWriter, frame: int, t_ns: int, totals: dict[str, float]) -> dict[str, Any]:
+            write: Callable[[str, Any, int, int], None], frame: int, t_ns: int, totals: dict[str, float]
+            ) -> dict[str, Any]:
     """Optional stage hook ``finish(ctx, state) -> {topic: message}``, called once after the last frame.
 
     What it returns is written at the last frame's index and time (the experience map's final graph and
@@ -327,7 +340,7 @@ def _finish(ordered: list[type], instances: dict[str, Any], ctxs: dict[str, Any]
         totals[cls.name] += (time.perf_counter() - t0) * 1e3
         for port in cls.outputs:
             if port.topic in result:
-                out.write(port.topic, result[port.topic], frame, t_ns)
+                write(port.topic, result[port.topic], frame, t_ns)
                 written[port.topic] = result[port.topic]
     return written
 

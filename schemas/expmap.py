@@ -50,6 +50,18 @@ class ExpmapGraph:
     """Times so far an existing node other than the active one was activated (dead reckoning reset to it)."""
     hash_collisions: int = 0
     """Times so far a re-entered template had more than one experience below the threshold (nothing done)."""
+    delta: bool = False
+    """A recorded snapshot holding only what changed since the one before (``pipeline.expmap_deltas``):
+    the node and link arrays then hold nodes ``base_nodes..num_nodes-1`` and links
+    ``base_links..num_links-1``, and ``moved_*`` the new poses of older nodes that moved. Readers
+    rebuild the full graph; the final snapshot is always whole."""
+    base_nodes: int = 0
+    base_links: int = 0
+    moved_id: tuple[int, ...] = ()
+    moved_x: tuple[float, ...] = ()
+    moved_y: tuple[float, ...] = ()
+    moved_z: tuple[float, ...] = ()
+    moved_yaw: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)

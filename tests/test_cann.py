@@ -108,9 +108,17 @@ def test_batch_equals_single_runs_and_continuation(dtype):
     pos = rng.uniform(-np.pi, np.pi, (5, 200))
     U = m.run(pos)
     assert U.shape == (5, 200, 37) and U.dtype == dtype
+    # Batched and single runs are two code paths (BLAS may block a batch differently): equal to
+    # 1e-12 relative in float64 (1e-5 in float32), not bit for bit; one path run twice is bit-identical.
+    tol = 1e-12 if dtype == np.float64 else 1e-5
+    scale = float(np.abs(U).max())
+
+    def close(a, b):
+        np.testing.assert_allclose(a, b, rtol=tol, atol=tol * scale)
+
     for b in range(5):
-        np.testing.assert_array_equal(U[b], m.run(pos[b]))
-    np.testing.assert_array_equal(U[1:3], m.run(pos[1:3]))
+        close(U[b], m.run(pos[b]))
+    close(U[1:3], m.run(pos[1:3]))
     first = m.run(pos[:, :120])
     rest = m.run(pos[:, 120:], u0=first[:, -1])
     np.testing.assert_array_equal(np.concatenate([first, rest], axis=1), U)
@@ -118,9 +126,9 @@ def test_batch_equals_single_runs_and_continuation(dtype):
     u = U[:, 50]
     cur = m.stimulus(pos[:, 51])
     np.testing.assert_array_equal(m.step(u, cur), U[:, 51])
-    np.testing.assert_array_equal(m.step(u[2], cur[2]), U[2, 51])
+    close(m.step(u[2], cur[2]), U[2, 51])
     # leading axes beyond one batch axis
-    np.testing.assert_array_equal(m.run(pos[:4].reshape(2, 2, 200)).reshape(4, 200, 37), U[:4])
+    close(m.run(pos[:4].reshape(2, 2, 200)).reshape(4, 200, 37), U[:4])
 
 
 def test_float32_agrees_with_float64():

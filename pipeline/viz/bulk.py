@@ -18,10 +18,12 @@ import numpy as np
 
 from pipeline import codec
 from pipeline.errors import PipelineError
+from pipeline.expmap_deltas import GraphReassembler
 from pipeline.recording import Recording
 from pipeline.viz import blueprint
 from pipeline.viz.painters import PAINTERS, Canvas, Style, painter_for, time_kind
 from pipeline.viz.stream import Stream
+from schemas import ExpmapGraph
 
 _SCHEMAS = {cls.PROTO_NAME: cls for cls in PAINTERS}
 BATCH = 500
@@ -89,13 +91,15 @@ def paint_recordings(paths: list[Path], stream: Stream, warn: Any = None) -> Vie
             painter = painter_for(topic, schema, style)
             assert painter is not None
             decode = rec.decoder(topic)
+            full = GraphReassembler(f"{rec.path}: {topic}").full if schema is ExpmapGraph else None
             f_all, t_all = np.array(frames, dtype=np.int64), np.array(times, dtype=np.int64)
             for start in range(0, len(data), BATCH):
                 part = slice(start, start + BATCH)
                 msgs = []
                 for k, raw in enumerate(data[part]):
                     try:
-                        msgs.append(codec.from_proto(schema, decode(raw)))
+                        msg = codec.from_proto(schema, decode(raw))
+                        msgs.append(full(msg) if full is not None else msg)  # map deltas made whole
                     except codec.CodecError as exc:
                         raise PipelineError(f"{rec.path}: {topic} at frame {frames[start + k]}: {exc}") from None
                 canvas.draw(root, f_all[part], t_all[part], painter.paint(f_all[part], t_all[part], msgs))

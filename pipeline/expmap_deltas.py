@@ -1,0 +1,104 @@
+"""Bounded ``/expmap/graph``: snapshots recorded as what changed, full graphs rebuilt on reading.
+
+The experience map's stage emits a whole graph every ``graph_every`` frames, which recorded as it is
+grows with the square of the route (every snapshot repeats every node). The runner records each one
+through a :class:`GraphDeltaEncoder`: the nodes and links created since the last snapshot, plus the
+new pose of every older node that moved by more than ``POSE_TOLERANCE`` since it was last recorded.
+Everything else about a node (its frame, template, cells) and a link never changes once created. The
+final snapshot is recorded whole, exactly. :class:`GraphReassembler` turns the recorded stream back
+into full graphs (the viewer, export); poses of intermediate snapshots are then within
+``POSE_TOLERANCE`` of the stage's, the final graph exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+
+from pipeline.errors import PipelineError
+from schemas import ExpmapGraph
+
+POSE_TOLERANCE = 1e-3
+"""Largest change (VO units for x, y, z; radians for yaw) of a node's pose left unrecorded in an
+intermediate snapshot."""
+
+_NODE = ("node_x", "node_y", "node_z", "node_yaw", "node_frame", "node_template", "node_gc_x", "node_gc_y",
+         "node_gc_z", "node_hdc_yaw", "node_hdc_height")
+_LINK = ("link_from", "link_to", "link_d_xy", "link_d_z", "link_heading", "link_facing")
+_POSE = ("node_x", "node_y", "node_z", "node_yaw")
+
+
+def _pose(g: ExpmapGraph) -> np.ndarray:
+    return np.array([g.node_x, g.node_y, g.node_z, g.node_yaw], dtype=np.float64).reshape(4, -1)
+
+
+class GraphDeltaEncoder:
+    """Turns a run's successive full snapshots into deltas (one encoder per run and channel)."""
+
+    def __init__(self, tolerance: float = POSE_TOLERANCE) -> None:
+        self.tolerance = tolerance
+        self.nodes = 0
+        self.links = 0
+        self.sent = np.zeros((4, 0))
+
+    def encode(self, g: ExpmapGraph) -> ExpmapGraph:
+        pose = _pose(g)
+        n, k = pose.shape[1], len(g.link_from)
+        if g.final or g.delta or n < self.nodes or k < self.links:
+            self.nodes, self.links, self.sent = n, k, pose.copy()
+            return g
+        n0, k0 = self.nodes, self.links
+        change = np.abs(pose[:, :n0] - self.sent[:, :n0])
+        change[3] = np.abs((change[3] + math.pi) % (2 * math.pi) - math.pi)  # yaw on the circle
+        moved = np.flatnonzero((change > self.tolerance).any(axis=0))
+        self.sent = np.concatenate([self.sent[:, :n0], pose[:, n0:]], axis=1)
+        self.sent[:, moved] = pose[:, moved]
+        self.nodes, self.links = n, k
+        fields = {f: tuple(getattr(g, f))[n0:] for f in _NODE}
+        fields.update({f: tuple(getattr(g, f))[k0:] for f in _LINK})
+        return dataclasses.replace(
+            g, **fields, delta=True, base_nodes=n0, base_links=k0, moved_id=tuple(int(i) for i in moved),
+            moved_x=tuple(float(v) for v in pose[0, moved]), moved_y=tuple(float(v) for v in pose[1, moved]),
+            moved_z=tuple(float(v) for v in pose[2, moved]), moved_yaw=tuple(float(v) for v in pose[3, moved]))
+
+
+class GraphReassembler:
+    """Rebuilds full snapshots from a recorded stream (in order); full messages pass through."""
+
+    def __init__(self, where: str = "/expmap/graph") -> None:
+        self.where = where
+        self.last: ExpmapGraph | None = None
+
+    def full(self, m: ExpmapGraph) -> ExpmapGraph:
+        if not m.delta:
+            self.last = m
+            return m
+        prev = self.last
+        have_nodes = len(prev.node_x) if prev is not None else 0
+        have_links = len(prev.link_from) if prev is not None else 0
+        if (have_nodes, have_links) != (m.base_nodes, m.base_links):
+            raise PipelineError(f"{self.where} at frame {m.frame}: a delta snapshot over {m.base_nodes} nodes "
+                                f"and {m.base_links} links follows one of {have_nodes} and {have_links} "
+                                f"(a snapshot is missing)")
+        fields = {f: (tuple(getattr(prev, f)) if prev is not None else ()) + tuple(getattr(m, f))
+                  for f in _NODE + _LINK}
+        if m.moved_id:
+            for name, values in zip(_POSE, (m.moved_x, m.moved_y, m.moved_z, m.moved_yaw)):
+                arr = list(fields[name])
+                for i, v in zip(m.moved_id, values):
+                    arr[i] = v
+                fields[name] = tuple(arr)
+        full = dataclasses.replace(m, **fields, delta=False, base_nodes=0, base_links=0, moved_id=(),
+                                   moved_x=(), moved_y=(), moved_z=(), moved_yaw=())
+        self.last = full
+        return full
+
+
+def reassemble(messages: Iterable[ExpmapGraph], where: str = "/expmap/graph") -> Iterator[ExpmapGraph]:
+    """Full graphs, in order, from a recorded ``/expmap/graph`` stream (old recordings: unchanged)."""
+    r = GraphReassembler(where)
+    for m in messages:
+        yield r.full(m)

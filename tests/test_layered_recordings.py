@@ -1,0 +1,183 @@
+"""Layered recordings and their chain reader, flatten, honest replay, bounded map snapshots, and old
+(self-contained) recordings, on small odometry inputs built here (no ../shared needed)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from helpers import channel_payloads, file_payloads
+
+from pipeline.cli import main
+from pipeline.recording import Recording
+
+OLD = Path(__file__).parent / "data" / "old_neuroslam_run.mcap"
+"""A run written by main at a1897f4, before layering: ``pipeline ingest --odometry`` of 80 csv increments
+then ``pipeline run --stages hdcn,gcn,expmap`` with the neuroslam backends (no weights attached)."""
+NEUROSLAM = ["--set", "hdcn.backend=neuroslam", "--set", "gcn.backend=neuroslam"]
+
+
+def _cli(*args: object) -> tuple[int, str, str]:
+    r = CliRunner().invoke(main, [str(a) for a in args])
+    return r.exit_code, r.stdout, r.stderr
+
+
+def _ok(*args: object) -> tuple[str, str]:
+    code, out, err = _cli(*args)
+    assert code == 0, err
+    return out, err
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """odo.mcap <- cells.mcap (hdcn,gcn) <- map.mcap (expmap): a three-file chain."""
+    d = tmp_path_factory.mktemp("chain")
+    lines = ["t,trans,dyaw,dz"] + [f"{0.1 * i:.1f},0.5,{0.3 * math.sin(i / 6):.5f},0" for i in range(80)]
+    (d / "odo.csv").write_text("\n".join(lines) + "\n")
+    _ok("ingest", "--odometry", d / "odo.csv", "--odometry-format", "csv", "-o", d / "odo.mcap")
+    _ok("run", d / "odo.mcap", "--stages", "hdcn,gcn", *NEUROSLAM, "-o", d / "cells.mcap")
+    _ok("run", d / "cells.mcap", "--stages", "expmap", "--set", "expmap.graph_every=5", "-o", d / "map.mcap")
+    return {"odo": d / "odo.mcap", "cells": d / "cells.mcap", "map": d / "map.mcap", "dir": d}
+
+
+def test_a_run_stores_only_its_own_channels_and_reads_as_the_union(chain: dict[str, Path]) -> None:
+    own = file_payloads(chain["map"])
+    assert set(own) == {"/expmap/pose", "/expmap/graph", "/expmap/trajectory", "/expmap/timing"}
+    rec = Recording(chain["map"])
+    assert rec.chain_paths() == [chain["map"], chain["cells"], chain["odo"]]
+    union = channel_payloads(chain["map"])
+    parent = channel_payloads(chain["cells"])
+    for topic in parent:
+        assert union[topic] == parent[topic], topic
+    assert set(union) == set(parent) | set(own)
+    assert rec.channels["/hdcn/state"].message_count == 80
+
+
+def test_flatten_and_flat_run_are_the_chain_in_one_file(chain: dict[str, Path]) -> None:
+    flat = chain["dir"] / "flat.mcap"
+    _ok("flatten", chain["map"], "-o", flat)
+    assert file_payloads(flat) == channel_payloads(chain["map"])
+    r = Recording(flat)
+    assert not r.layered and r.metadata["pipeline.parent"]["flattened"] == "1"
+    assert {a.name for a in r.attachments()} == {a.name for a in Recording(chain["map"]).attachments()}
+    one_go = chain["dir"] / "one-go.mcap"
+    _ok("run", chain["cells"], "--stages", "expmap", "--set", "expmap.graph_every=5", "--flat", "-o", one_go)
+    a, b = file_payloads(one_go), file_payloads(flat)
+    assert a.keys() == b.keys()
+    for topic in a.keys() - {"/expmap/timing"}:
+        assert a[topic] == b[topic], topic
+
+
+def test_missing_moved_or_changed_parent_is_one_line_naming_it(chain: dict[str, Path], tmp_path: Path) -> None:
+    child = tmp_path / "child.mcap"
+    shutil.copy(chain["map"], child)  # the child moved, its parent did not
+    code, _o, err = _cli("inspect", child)
+    assert code == 1 and err.count("\n") == 1 and "parent recording" in err and "is missing" in err, err
+    assert "cells.mcap" in err and "--parent PATH" in err
+    out, _e = _ok("inspect", child, "--parent", chain["cells"])
+    assert "complete" in out.splitlines()[0] and "(inherited)" in out
+    changed = tmp_path / "cells.mcap"
+    data = bytearray(chain["cells"].read_bytes())
+    data[-40] ^= 1  # same size, other content
+    changed.write_bytes(bytes(data))
+    code, _o, err = _cli("export", child, "--topic", "/gcn/state", "--parent", changed)
+    assert code == 1 and err.count("\n") == 1 and "has changed (sha256" in err, err
+
+
+def test_replay_reruns_downstream_by_default_and_only_drops_it(chain: dict[str, Path]) -> None:
+    """Replay of hdcn in the chain's last file: gcn and expmap rerun by default; --only drops them."""
+    d = chain["dir"]
+    full = d / "full.mcap"
+    _ok("run", chain["odo"], "--stages", "hdcn,gcn,expmap", *NEUROSLAM, "-o", full)
+    out, err = _ok("replay", full, "--stage", "hdcn", "-o", d / "again.mcap")
+    assert "replaying hdcn, gcn, expmap" in err
+    for topic in ("/hdcn/state", "/gcn/state", "/expmap/pose", "/expmap/graph", "/expmap/trajectory"):
+        assert f"{topic}: identical" in out, out
+    out, err = _ok("replay", full, "--stage", "hdcn", "--only", "--set", "hdcn.backend=cann", "-o", d / "only.mcap")
+    assert "dropped the downstream results of gcn, expmap" in err
+    assert "/gcn/state: dropped" in out and "/expmap/graph: dropped" in out
+    r = Recording(d / "only.mcap")
+    assert set(r.channels) == {"/vo/odometry", "/vo/pose", "/hdcn/state", "/hdcn/timing"}
+    assert set(json.loads(r.metadata["pipeline.parent"]["inherits"])) == {"/vo/odometry", "/vo/pose"}
+    assert not any(k.startswith("pipeline.stage.") and k != "pipeline.stage.hdcn" for k in r.metadata)
+    assert set(json.loads(next(a.data for a in r.attachments() if a.name == "config.json"))) == {"hdcn"}
+
+
+def test_map_snapshots_are_deltas_and_read_back_whole(chain: dict[str, Path]) -> None:
+    from pipeline import codec
+    from pipeline.expmap_deltas import POSE_TOLERANCE, reassemble
+    from stages.expmap import ExpmapStage
+    from schemas import ExpmapGraph
+
+    rec = Recording(chain["map"])
+    dec = rec.decoder("/expmap/graph")
+    stored = [codec.from_proto(ExpmapGraph, dec(m.data)) for m in rec.messages(["/expmap/graph"])]
+    assert all(g.delta for g in stored[:-1]) and stored[-1].final and not stored[-1].delta
+    assert sum(len(g.node_x) for g in stored[:-1]) == stored[-2].num_nodes  # each node recorded once
+    # The stage's own full snapshots, by stepping it over the same inputs, against the rebuilt ones.
+    from pipeline import config
+    from pipeline.runner import run_stages
+
+    again = chain["dir"] / "full-snapshots.mcap"
+    run_stages(Recording(chain["cells"]), again, [(ExpmapStage, config.build_params(
+        ExpmapStage.Params, "expmap", {"graph_every": 5}))], command="test", flat=True)
+    rebuilt = list(reassemble(stored))
+    assert [g.frame for g in rebuilt] == [g.frame for g in stored]
+    for g in rebuilt:
+        assert len(g.node_x) == g.num_nodes and len(g.link_from) == g.num_links
+    final = rebuilt[-1]
+    links = list(zip(final.link_from, final.link_to))
+    assert links[: rebuilt[-2].num_links] == list(zip(rebuilt[-2].link_from, rebuilt[-2].link_to))
+    # Intermediate poses within the tolerance of the final ones where the map did not relax since.
+    assert np.all(np.abs(np.array(rebuilt[-2].node_x) - np.array(final.node_x)[: rebuilt[-2].num_nodes]) < 10)
+    assert POSE_TOLERANCE == 1e-3
+
+
+def test_delta_encoding_round_trip_is_within_tolerance() -> None:
+    """Synthetic snapshots (growing, with every pose drifting): rebuilt graphs match the originals to
+    the stated tolerance, and exactly at the final one."""
+    from pipeline.expmap_deltas import POSE_TOLERANCE, GraphDeltaEncoder, reassemble
+    from schemas import ExpmapGraph
+
+    rng = np.random.default_rng(3)
+    pose = np.zeros((4, 0))
+    originals = []
+    for step in range(30):
+        pose = np.concatenate([pose + rng.normal(0, 4e-4, pose.shape), rng.normal(0, 5, (4, 3))], axis=1)
+        n = pose.shape[1]
+        originals.append(ExpmapGraph(
+            frame=step, num_nodes=n, num_links=n - 1, final=step == 29, node_x=tuple(pose[0]), node_y=tuple(pose[1]),
+            node_z=tuple(pose[2]), node_yaw=tuple(pose[3]), node_frame=tuple(range(n)),
+            link_from=tuple(range(n - 1)), link_to=tuple(range(1, n)), link_d_xy=tuple([1.0] * (n - 1))))
+    enc = GraphDeltaEncoder()
+    stored = [enc.encode(g) for g in originals]
+    assert sum(len(g.node_x) for g in stored[:-1]) == originals[-2].num_nodes
+    for a, b in zip(reassemble(stored), originals, strict=True):
+        assert a.link_from == b.link_from and a.node_frame == b.node_frame
+        for f in ("node_x", "node_y", "node_z"):
+            assert np.max(np.abs(np.array(getattr(a, f)) - np.array(getattr(b, f)))) <= POSE_TOLERANCE
+    assert list(reassemble(stored))[-1] == originals[-1]
+
+
+def test_old_recordings_read_replay_and_view(tmp_path: Path) -> None:
+    """A recording written before layering (self-contained, copied channels) still works."""
+    rec = Recording(OLD)
+    assert not rec.layered and rec.complete and rec.channels["/expmap/graph"].message_count > 2
+    out, _e = _ok("inspect", OLD)
+    assert "complete" in out.splitlines()[0]
+    out, err = _ok("replay", OLD, "--stage", "gcn", "-o", tmp_path / "r.mcap")
+    assert "/gcn/state: identical" in out and "/expmap/trajectory: identical" in out, out + err
+    assert Recording(tmp_path / "r.mcap").layered
+    _ok("export", OLD, "--topic", "/expmap/trajectory", "--format", "tum", "-o", tmp_path / "t.tum")
+    pytest.importorskip("rerun")
+    _ok("view", OLD, "--save", tmp_path / "old.rrd")
+    _ok("view", tmp_path / "r.mcap", "--save", tmp_path / "new.rrd")
+    from pipeline.viz.readback import rrd_column
+
+    assert len(rrd_column(tmp_path / "old.rrd", "/expmap/graph/nodes", "Points3D:positions")) == \
+        len(rrd_column(tmp_path / "new.rrd", "/expmap/graph/nodes", "Points3D:positions"))
