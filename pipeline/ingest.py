@@ -82,18 +82,19 @@ class IngestResult:
 
 
 def _png_damage(data: bytes) -> str | None:
-    """Why a PNG's chunk structure is broken (a chunk CRC, a cut chunk), checked here so that libpng
-    never sees it (libpng prints its own lines on stderr)."""
+    """Why a PNG's chunk structure is broken (a chunk CRC, a cut file), checked here so that libpng never
+    sees it (libpng prints its own lines on stderr)."""
     pos = 8
     while pos + 12 <= len(data):
         length = int.from_bytes(data[pos:pos + 4], "big")
         kind = data[pos + 4:pos + 8]
         end = pos + 12 + length
+        if not kind.isalpha():
+            return "not a decodable image (its PNG chunks are damaged)"
         if end > len(data):
-            return f"truncated PNG (chunk {kind.decode('latin-1')!r} is cut short)"
-        crc = int.from_bytes(data[end - 4:end], "big")
-        if zlib.crc32(data[pos + 4:end - 4]) != crc:
-            return f"corrupt PNG (chunk {kind.decode('latin-1')!r} fails its CRC)"
+            return "truncated PNG (no IEND chunk)"
+        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+            return f"not a decodable image (PNG chunk {kind.decode('ascii')} fails its CRC)"
         if kind == b"IEND":
             return None
         pos = end
@@ -314,7 +315,7 @@ def _ingest_odometry_only(out_path: Path, opts: IngestOptions, force: bool, comm
         out.add_metadata(provenance.RUN, provenance.run_record(command))
         w = _Writer(out, opts, track, kitti, tum)
         for index in range(0, len(track), opts.every):
-            t_ns = int(track.times_ns[index])
+            t_ns = check_time_ns(int(track.times_ns[index]), f"{track.path}: pose {index + 1}")
             w.frame(index, t_ns, track.xyzh[index])
             manifest.update(f"{index} {t_ns} ".encode())
             result.frames += 1

@@ -57,3 +57,11 @@ def kitti_run(kitti_rec: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     params = config.build_params(VoStage.Params, "vo", {})
     run_stages(Recording(kitti_rec), out, [(VoStage, params)], command="test")
     return out
+
+
+@pytest.fixture(scope="session")
+def kitti_flat_run(kitti_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``kitti_run`` flattened into one self-contained file (what rerun and Foxglove open)."""
+    from pipeline.recording import Recording, flatten
+
+    return flatten(Recording(kitti_run), tmp_path_factory.mktemp("kitti_flat") / "flat.mcap")

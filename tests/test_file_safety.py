@@ -310,9 +310,9 @@ def test_8_negative_and_huge_times_are_one_line_errors(images: Path, tmp_path: P
     _one_line_error(code, err, "beyond what a recording holds")
     for t0 in ("-0.5", "1e20"):
         csv = tmp_path / f"odo{t0}.csv"
-        csv.write_text(f"t,trans,dyaw,dz\n{t0},1,0,0\n1e21,1,0,0\n")
+        csv.write_text(f"t,trans,dyaw,dz\n{t0},1,0,0\n{1e21 if t0 == '1e20' else 3.0},1,0,0\n")
         code, _o, err = _cli("ingest", "--odometry", csv, "--odometry-format", "csv", "-o", tmp_path / "c.mcap")
-        _one_line_error(code, err, f"{csv}:2")
+        _one_line_error(code, err, f"{csv}:2" if t0 == "1e20" else f"{csv}: pose 1: time -0.5 s is negative")
     assert _leftovers(tmp_path) == [] and not list(tmp_path.glob("*.mcap"))
 
 

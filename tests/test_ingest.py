@@ -344,4 +344,5 @@ def test_real_process_prints_one_line_for_a_corrupt_image(tmp_path: Path) -> Non
     proc = subprocess.run([str(exe), "ingest", str(tmp_path / "i"), "--fps", "1", "-o", str(tmp_path / "o.mcap")],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
-    assert proc.stderr == "error: 1.png (frame 1): not a decodable image; pass --skip-bad to leave it out\n"
+    assert proc.stderr == ("error: 1.png (frame 1): not a decodable image (its PNG chunks are damaged); pass "
+                           "--skip-bad to leave it out\n")

@@ -406,16 +406,16 @@ def test_a_run_streams_to_a_listening_server(kitti_rec: Path, tmp_path: Path) ->
 
 # --- rerun's own MCAP loader (`rerun RUN.mcap`) -------------------------------------------------
 
-def test_rerun_loads_our_recordings_natively(kitti_run: Path) -> None:
-    c = mcap_loader_contents(kitti_run)
+def test_rerun_loads_our_recordings_natively(kitti_flat_run: Path) -> None:
+    c = mcap_loader_contents(kitti_flat_run)  # rerun reads one file: the flattened chain
     assert _rows(c, "/camera/image", "EncodedImage", "message_log_time") == 160
     assert _rows(c, "/vo/pose", "InstancePoses3D", "message_log_time") == 160
     assert _rows(c, "/groundtruth/pose", "InstancePoses3D", "message_log_time") == 160
 
 
-def test_rerun_cli_converts_a_recording(kitti_run: Path, tmp_path: Path) -> None:
+def test_rerun_cli_converts_a_recording(kitti_flat_run: Path, tmp_path: Path) -> None:
     """The `rerun` binary of this environment (what `rerun RUN.mcap` runs) converts it headless."""
-    proc = _rerun(["mcap", "convert", str(kitti_run), "-o", str(tmp_path / "c.rrd")], tmp_path)
+    proc = _rerun(["mcap", "convert", str(kitti_flat_run), "-o", str(tmp_path / "c.rrd")], tmp_path)
     try:
         proc.wait(timeout=120)
     finally:

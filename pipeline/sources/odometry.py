@@ -59,7 +59,7 @@ import numpy as np
 from pipeline.errors import PipelineError
 from pipeline.rotations import quat_to_matrix
 from pipeline.sources.groundtruth import check_rotation
-from pipeline.sources.timestamps import check_time_ns, parse_seconds
+from pipeline.sources.timestamps import MAX_NS, check_time_ns, parse_seconds
 from schemas import Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
 
 ODOMETRY_FORMATS = ("tum", "kitti", "csv")
@@ -154,7 +154,9 @@ def _times(path: Path, numbers: list[int], texts: list[str]) -> np.ndarray:
         t = parse_seconds(text)
         if t is None:
             raise PipelineError(f"{path}:{number}: {text!r} is not a time in seconds (column t)")
-        times[i] = check_time_ns(t, f"{path}:{number}")
+        if abs(t) > MAX_NS:  # odometry may start before the images (negative) but must fit in ns
+            check_time_ns(t, f"{path}:{number}")
+        times[i] = t
     bad = np.flatnonzero(np.diff(times) <= 0)
     if bad.size:
         i = int(bad[0])
