@@ -20,8 +20,41 @@ def need(path: Path) -> Path:
     return path
 
 
+def _synthetic_kitti(root: Path) -> Path:
+    """Without ../shared: kitti07_f160's layout (image_0_480x270/000000.png.., times.txt, poses.txt)
+    made with ``pipeline synth`` (the first 160 frames of the carpark, 480x270, 10 Hz, KITTI ground
+    truth), so the tests that need *a* camera recording still run. Tests that compare against the
+    real KITTI numbers ask for ``real_kitti_dir``."""
+    import shutil
+
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    world = root / "world"
+    r = CliRunner().invoke(main, ["synth", "--route", "carpark", "--frames", "160", "-o", str(world)])
+    assert r.exit_code == 0, r.output
+    out = root / "kitti07_f160_synthetic"
+    images = out / "image_0_480x270"
+    images.mkdir(parents=True)
+    for i, png in enumerate(sorted(world.glob("frame_*.png"))):
+        shutil.move(str(png), images / f"{i:06d}.png")
+    shutil.copy(world / "times.txt", out / "times.txt")
+    shutil.copy(world / "groundtruth_kitti.txt", out / "poses.txt")
+    return out
+
+
 @pytest.fixture(scope="session")
-def kitti_dir() -> Path:
+def kitti_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """kitti07_f160 from ../shared, else a synthetic recording laid out like it."""
+    if KITTI.exists():
+        return KITTI
+    return _synthetic_kitti(tmp_path_factory.mktemp("synthetic_kitti"))
+
+
+@pytest.fixture(scope="session")
+def real_kitti_dir() -> Path:
+    """The real kitti07_f160 (tests of KITTI-specific numbers); skipped without ../shared."""
     return need(KITTI)
 
 
