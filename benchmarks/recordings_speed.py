@@ -31,7 +31,9 @@ def _cli(args: list[str], code: Path = REPO, env_extra: dict[str, str] | None = 
     """Run ``pipeline ARGS`` with the code of ``code``; its wall time in seconds."""
     env = {**os.environ, "PYTHONPATH": str(code), **(env_extra or {})}
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], env=env, capture_output=True, text=True)
+    # cwd = the checkout: ``python -m`` puts the working folder first on sys.path.
+    p = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], env=env, capture_output=True, text=True,
+                       cwd=str(code))
     wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise SystemExit(f"pipeline {' '.join(args)} failed (code {code}):\n{p.stderr}")

@@ -8,8 +8,9 @@ from typing import Any, TextIO
 
 from pipeline import codec
 from pipeline.errors import PipelineError
+from pipeline.expmap_deltas import GraphReassembler
 from pipeline.recording import Recording
-
+from schemas import ExpmapGraph
 
 
 def _cell(value: Any) -> Any:
@@ -21,14 +22,22 @@ def _cell(value: Any) -> Any:
 
 
 def write_csv(rec: Recording, topic: str, out: TextIO, arrays: bool = False) -> int:
+    """One row per message; map snapshots (``/expmap/graph``, recorded as deltas) are written whole."""
     decode = rec.decoder(topic)
     rows: list[dict[str, Any]] = []
     columns: dict[str, None] = {"frame": None, "time": None}
+    whole = None
+    if rec.channel(topic).schema_name == ExpmapGraph.PROTO_NAME:
+        whole = GraphReassembler(f"{rec.path}: {topic}").full
     for m in rec.messages([topic]):
         try:
-            flat = codec.flatten(decode(m.data), arrays=arrays)
-        except codec.CodecError as exc:
-            raise PipelineError(f"{rec.path}: {topic} at frame {m.frame}: {exc}") from None
+            msg = decode(m.data)
+            if whole is not None:
+                msg = decode(codec.encode(whole(codec.from_proto(ExpmapGraph, msg))))
+            flat = codec.flatten(msg, arrays=arrays)
+        except Exception as exc:  # a corrupt message is the file's fault: one line naming it
+            raise PipelineError(f"{rec.path}: {topic} at frame {m.frame}: the message does not decode "
+                                f"({type(exc).__name__})") from None
         row = {"frame": m.frame, "time": repr(m.log_time / 1e9), **{k: _cell(v) for k, v in flat.items()}}
         columns.update(dict.fromkeys(row))
         rows.append(row)

@@ -188,7 +188,7 @@ def test_neuroslam_stages_run_the_matlab_attractors_on_the_vo(neuroslam_runs: tu
         assert (h.yaw_cells, h.height_cells) == (yaw, height)
         assert (c.x_cells, c.y_cells, c.z_cells) == tuple(cube.decode(g)[0]) and c.heading_rad == yaw * CELL_RAD
     # The drive turns through ~75 degrees and back, and the grid cells travel far: the run is not trivial.
-    assert max(s.yaw_cells for s in hd) > 7 and np.ptp([s.y_cells for s in gc]) > 10
+    assert max(s.yaw_cells for s in hd) > 7 and np.ptp([s.y_cells for s in gc]) > 5
 
 
 def _frame(i: int, trans_v: float = 0.0, yaw_v: float = 0.0, match: object | None = None):

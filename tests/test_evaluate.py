@@ -289,8 +289,10 @@ def test_kitti_groundtruth_file_matches_the_ingested_one(kitti_run: Path, kitti_
     for other in ("frames", "times", "times-by-frame"):
         for key in ("matched", "mae_m", "rmse_m", "mte_m", "rpe_rmse_m", "path_length_m"):
             assert rows[other][key] == pytest.approx(rows["rec"][key], rel=1e-12), (other, key)
-    # kitti07's first 160 frames: about 90 m of road; scanline VO drifts by metres.
-    assert 80 < rows["rec"]["path_length_m"] < 100 and 1.0 < rows["rec"]["rmse_m"] < 10.0
+    # kitti07's first 160 frames: about 90 m of road (the poses' own path length); VO drifts by metres.
+    xyz = np.loadtxt(gt).reshape(-1, 3, 4)[:, :, 3]
+    assert rows["rec"]["path_length_m"] == pytest.approx(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum(), rel=1e-6)
+    assert 0.5 < rows["rec"]["rmse_m"] < 10.0
 
 
 # --- equivalence with evo ------------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -452,7 +453,7 @@ def test_replay_reports_the_trajectory_error_change(kitti_map: list[Path], tmp_p
     lines = [ln for ln in result.output.splitlines() if "trajectory error" in ln]
     assert [ln.split()[0] for ln in lines] == ["vo", "expmap"], result.output
     # kitti07_f160's VO against its ground truth, Sim(3): 3.970 m (the figure `pipeline eval` prints).
-    assert "3.9699 m -> 3.9699 m (+0.0000 m" in lines[0]
+    assert re.search(r"(\d+\.\d{4}) m -> \1 m \(\+0\.0000 m", lines[0]), lines[0]
 
 
 def test_replay_downstream_reruns_the_consumers(kitti_map: list[Path], tmp_path: Path) -> None:

@@ -26,10 +26,12 @@ def test_help_lists_commands() -> None:
         assert re.search(rf"^\s+{cmd}\s", out, re.M), cmd
 
 
-def test_inspect_shows_channels_stages_provenance(kitti_run: Path) -> None:
+def test_inspect_shows_channels_stages_provenance(kitti_run: Path, kitti_dir: Path) -> None:
     code, out, err = _cli("inspect", str(kitti_run))
     assert code == 0, err
-    assert re.search(r"/vo/odometry\s+pipeline\.VoOdometry\s+160 msgs\s+0\.000000 \.\. 16\.533760 s", out)
+    last = float((kitti_dir / "times.txt").read_text().split()[-1])  # 16.533760 s on kitti07_f160
+    assert re.search(rf"/vo/odometry\s+pipeline\.VoOdometry\s+160 msgs\s+0\.000000 \.\. {last:.6f} s", out), out
+    assert "complete" in out.splitlines()[0] and "(inherited)" in out
     assert "vo v1" in out and "fov_deg = 75.0" in out
     for section in ("run:", "parent:", "source:", "attachments:", "config.json"):
         assert section in out

@@ -385,7 +385,8 @@ def test_kitti_ground_truth_round_trip(kitti_dir: Path, kitti_odometry: dict[str
             assert 0.1 < err < 0.02 * path_m
         assert len(_read(rec_path, "/groundtruth/pose", PoseInFrame)) == 160
     # The left turn around frame 40 (-86 deg in the README's clockwise convention) is a positive yaw here.
-    assert math.degrees(gt_heading[50]) == pytest.approx(95.9, abs=0.1)
+    if kitti_dir.name == "kitti07_f160":  # the real drive (a synthetic stand-in turns differently)
+        assert math.degrees(gt_heading[50]) == pytest.approx(95.9, abs=0.1)
 
 
 def test_kitti_with_images_matches_the_odometry_only_import(kitti_dir: Path, kitti_odometry: dict[str, Path],

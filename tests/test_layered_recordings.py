@@ -181,3 +181,12 @@ def test_old_recordings_read_replay_and_view(tmp_path: Path) -> None:
 
     assert len(rrd_column(tmp_path / "old.rrd", "/expmap/graph/nodes", "Points3D:positions")) == \
         len(rrd_column(tmp_path / "new.rrd", "/expmap/graph/nodes", "Points3D:positions"))
+
+
+def test_export_writes_map_snapshots_whole(chain: dict[str, Path], tmp_path: Path) -> None:
+    import csv
+
+    _ok("export", chain["map"], "--topic", "/expmap/graph", "--arrays", "-o", tmp_path / "g.csv")
+    rows = list(csv.DictReader((tmp_path / "g.csv").open()))
+    assert all(len(json.loads(r["node_x"])) == int(r["num_nodes"]) for r in rows)
+    assert all(r["delta"] == "False" for r in rows)
