@@ -3,11 +3,13 @@
 The experience map's stage emits a whole graph every ``graph_every`` frames, which recorded as it is
 grows with the square of the route (every snapshot repeats every node). The runner records each one
 through a :class:`GraphDeltaEncoder`: the nodes and links created since the last snapshot, plus the
-new pose of every older node that moved by more than ``POSE_TOLERANCE`` since it was last recorded.
-Everything else about a node (its frame, template, cells) and a link never changes once created. The
-final snapshot is recorded whole, exactly. :class:`GraphReassembler` turns the recorded stream back
-into full graphs (the viewer, export); poses of intermediate snapshots are then within
-``POSE_TOLERANCE`` of the stage's, the final graph exact.
+new poses of older nodes that moved by more than ``POSE_TOLERANCE`` since they were last recorded,
+the most-moved first, at most ``MOVED_BASE + MOVED_PER_NODE x (new nodes)`` of them. Everything else
+about a node (its frame, template, cells) and a link never changes once created. So the channel grows
+linearly with the route even while relaxation after loop closures moves every node a little each
+frame; a node's pose left out is refreshed in a later snapshot. The final snapshot is recorded whole,
+exactly. :class:`GraphReassembler` turns the recorded stream back into full graphs (the viewer,
+export): intermediate poses are the stage's as last recorded, the final graph exact.
 """
 
 from __future__ import annotations
@@ -24,6 +26,11 @@ from schemas import ExpmapGraph
 POSE_TOLERANCE = 1e-3
 """Largest change (VO units for x, y, z; radians for yaw) of a node's pose left unrecorded in an
 intermediate snapshot."""
+
+MOVED_BASE = 64
+"""Older-node poses a snapshot may refresh whatever its new nodes (a constant per snapshot)."""
+MOVED_PER_NODE = 4
+"""More older-node poses a snapshot may refresh per node it adds (linear in the map's size)."""
 
 _NODE = ("node_x", "node_y", "node_z", "node_yaw", "node_frame", "node_template", "node_gc_x", "node_gc_y",
          "node_gc_z", "node_hdc_yaw", "node_hdc_height")
@@ -53,7 +60,12 @@ class GraphDeltaEncoder:
         n0, k0 = self.nodes, self.links
         change = np.abs(pose[:, :n0] - self.sent[:, :n0])
         change[3] = np.abs((change[3] + math.pi) % (2 * math.pi) - math.pi)  # yaw on the circle
-        moved = np.flatnonzero((change > self.tolerance).any(axis=0))
+        size = change.max(axis=0) if n0 else np.zeros(0)
+        moved = np.flatnonzero(size > self.tolerance)
+        budget = MOVED_BASE + MOVED_PER_NODE * (n - n0)
+        if moved.size > budget:  # the most-moved first (ties: lower id), the rest in later snapshots
+            order = np.lexsort((moved, -size[moved]))
+            moved = np.sort(moved[order[:budget]])
         self.sent = np.concatenate([self.sent[:, :n0], pose[:, n0:]], axis=1)
         self.sent[:, moved] = pose[:, moved]
         self.nodes, self.links = n, k

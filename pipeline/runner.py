@@ -15,6 +15,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -33,6 +34,8 @@ ProgressFn = Callable[[int], None]
 _SCHEMA_BY_NAME = {cls.PROTO_NAME: cls for cls in ALL_SCHEMAS}
 _PREFETCH = 32
 """Frames the reader thread may run ahead (bounded: memory stays flat on long recordings)."""
+_DECODERS = 2
+"""Image-decoding threads (the machines we target have two cores)."""
 
 
 class FrameSink(Protocol):
@@ -140,6 +143,9 @@ class _Reader:
         self.queue: queue.Queue[Any] = queue.Queue(maxsize=_PREFETCH)
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._work, name="pipeline-reader", daemon=True)
+        # Image decoding (OpenCV releases the GIL) on two workers, ahead of the stages, in frame order.
+        self.pool = ThreadPoolExecutor(max_workers=_DECODERS, thread_name_prefix="pipeline-decode") \
+            if self.images else None
 
     def __iter__(self) -> Iterator[_Frame]:
         self.thread.start()
@@ -150,9 +156,13 @@ class _Reader:
                     return
                 if isinstance(item, BaseException):
                     raise item
+                pixels = {t: f.result() for t, f in item.pixels.items()}
+                item.pixels = {t: g for t, g in pixels.items() if g is not None}
                 yield item
         finally:
             self.stop.set()
+            if self.pool is not None:
+                self.pool.shutdown(wait=False, cancel_futures=True)
             while self.thread.is_alive():
                 try:
                     self.queue.get_nowait()
@@ -193,10 +203,8 @@ class _Reader:
                 current[m.topic] = _decode(self.parent, self.externals[m.topic], self.decoders[m.topic], m)
                 if m.topic in self.clock:
                     t_ns = m.log_time
-                if m.topic in self.images:
-                    gray = decode_gray(current[m.topic].data)
-                    if gray is not None:
-                        pixels[m.topic] = gray
+                if m.topic in self.images and self.pool is not None:
+                    pixels[m.topic] = self.pool.submit(decode_gray, current[m.topic].data)
             if m.topic in self.watched and m.topic not in shown:
                 decoded = current.get(m.topic)  # decoded once for the stages, shown as it is
                 shown[m.topic] = decoded if decoded is not None else _decode(

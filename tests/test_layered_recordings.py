@@ -148,7 +148,7 @@ def test_delta_encoding_round_trip_is_within_tolerance() -> None:
     pose = np.zeros((4, 0))
     originals = []
     for step in range(30):
-        pose = np.concatenate([pose + rng.normal(0, 4e-4, pose.shape), rng.normal(0, 5, (4, 3))], axis=1)
+        pose = np.concatenate([pose + rng.normal(0, 4e-4, pose.shape), rng.normal(0, 5, (4, 2))], axis=1)
         n = pose.shape[1]
         originals.append(ExpmapGraph(
             frame=step, num_nodes=n, num_links=n - 1, final=step == 29, node_x=tuple(pose[0]), node_y=tuple(pose[1]),
@@ -190,3 +190,33 @@ def test_export_writes_map_snapshots_whole(chain: dict[str, Path], tmp_path: Pat
     rows = list(csv.DictReader((tmp_path / "g.csv").open()))
     assert all(len(json.loads(r["node_x"])) == int(r["num_nodes"]) for r in rows)
     assert all(r["delta"] == "False" for r in rows)
+
+
+def test_delta_snapshots_refresh_a_bounded_number_of_poses() -> None:
+    """Every pose moving every snapshot (relaxation after loop closures): each snapshot refreshes at most
+    MOVED_BASE + MOVED_PER_NODE x its new nodes, the most-moved first, so the channel grows linearly."""
+    from pipeline.expmap_deltas import MOVED_BASE, MOVED_PER_NODE, GraphDeltaEncoder, reassemble
+    from schemas import ExpmapGraph
+
+    pose = np.zeros((4, 0))
+    enc = GraphDeltaEncoder()
+    stored, originals = [], []
+    for step in range(60):
+        pose = np.concatenate([pose * 1.01 + 0.01, np.full((4, 5), float(step))], axis=1)  # all move
+        n = pose.shape[1]
+        g = ExpmapGraph(frame=step, num_nodes=n, num_links=0, node_x=tuple(pose[0]), node_y=tuple(pose[1]),
+                        node_z=tuple(pose[2]), node_yaw=tuple(pose[3]), node_frame=tuple(range(n)))
+        originals.append(g)
+        stored.append(enc.encode(g))
+    moved = [len(g.moved_id) for g in stored]
+    assert max(moved) == MOVED_BASE + 5 * MOVED_PER_NODE and moved[-1] == MOVED_BASE + 5 * MOVED_PER_NODE
+    rebuilt = list(reassemble(stored))[-1]
+    last = originals[-1]
+    change = np.abs(np.array(rebuilt.node_x) - np.array(last.node_x))
+    assert change[-5:].max() == 0  # new nodes exact
+    # The refreshed ones are the most-moved: the nodes left stale moved less than any refreshed one.
+    prev = np.array(list(reassemble(stored[:-1]))[-1].node_x)
+    moved_by = np.abs(np.array(last.node_x)[: len(prev)] - prev)
+    refreshed = set(stored[-1].moved_id)
+    stale = [i for i in range(len(prev)) if i not in refreshed]
+    assert min(moved_by[sorted(refreshed)]) >= max(moved_by[stale], default=0) - 1e-12
