@@ -69,8 +69,9 @@ def cells_speed(demo: Path, work: Path, baseline: Path | None, repeat: int) -> l
             _cli(["ingest", str(source), "--preset", "synth-carpark", "-o", str(old_rec), "--force"], baseline)
             _cli(["run", str(old_rec), "--stages", "vo", "--preset", "synth-carpark", "-o", str(old_vo), "--force"],
                  baseline)
-        old = _best(repeat, lambda: _cli(["run", str(old_vo), "--stages", "hdcn,gcn", "-o", str(work / "old-cells.mcap"),
-                                          "--force"], baseline))
+        old_cells = str(work / "old-cells.mcap")
+        old = _best(repeat, lambda: _cli(["run", str(old_vo), "--stages", "hdcn,gcn", "-o", old_cells, "--force"],
+                                         baseline))
         rows.append(("hdcn,gcn on recorded VO, code before layering", f"{old:.2f}", "s", ""))
         rows.append(("speed-up", f"{old / new:.2f}", "x", ">= 1.5"))
     return rows

@@ -122,7 +122,8 @@ def ingest(source: Path | None, output: Path | None, times: Path | None, fps: fl
         raise PipelineError(f"preset {preset}: unknown [ingest] keys {', '.join(sorted(set(defaults) - known))}")
     opts = IngestOptions(times=times, fps=fps if fps is not None else defaults.get("fps"), gt=gt,
                          gt_format=gt_format or (defaults.get("gt_format") if gt else None), topic=topic,
-                         skip_bad=skip_bad, every=every if every is not None else int(defaults.get("every", 1)), odometry=odometry,
+                         skip_bad=skip_bad, every=every if every is not None else int(defaults.get("every", 1)),
+                         odometry=odometry,
                          odometry_format=odometry_format, odometry_scale=odometry_scale, odometry_yaw=odometry_yaw,
                          odometry_axes=odometry_axes)
     named = source if source is not None else odometry
@@ -316,7 +317,9 @@ def _report_trajectory_change(old: Any, new: Any) -> None:
     from pipeline.evaluate import evaluate
     from pipeline.trajectories import recording_groundtruth, run_trajectories
 
-    if "/groundtruth/pose" not in new.channels:
+    from pipeline.topics import GROUNDTRUTH_POSE
+
+    if GROUNDTRUTH_POSE not in new.channels:
         return
     try:
         gt = recording_groundtruth(new)

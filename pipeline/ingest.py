@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline import provenance
+from pipeline import provenance, topics
 from pipeline.errors import PipelineError
 from pipeline.recording import RecordingWriter, check_output
 from pipeline.sources import SourceFrame
@@ -31,14 +31,15 @@ from pipeline.sources import groundtruth as gtio
 from pipeline.sources import odometry as odio
 from pipeline.sources.bag import iter_bag
 from pipeline.sources.folder import iter_files, list_images
-from pipeline.sources.timestamps import check_fps, check_time_ns, read_times, times_from_fps, times_from_names
+from pipeline.sources.timestamps import (check_fps, check_time_ns, read_times, times_from_fps,
+                                         times_from_names)
 from pipeline.sources.video import VIDEO_SUFFIXES, iter_video
 from schemas import CompressedImage, Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
 
-IMAGE_TOPIC = "/camera/image"
-GT_TOPIC = "/groundtruth/pose"
-ODOMETRY_TOPIC = "/vo/odometry"  # the topic name the cells read (stages/hdcn.py, stages/gcn.py)
-ODOMETRY_POSE_TOPIC = "/vo/pose"
+IMAGE_TOPIC = topics.CAMERA_IMAGE
+GT_TOPIC = topics.GROUNDTRUTH_POSE
+ODOMETRY_TOPIC = topics.VO_ODOMETRY  # the topic name the cells read (stages/hdcn.py, stages/gcn.py)
+ODOMETRY_POSE_TOPIC = topics.VO_POSE
 NOTHING_TO_INGEST = ("nothing to ingest: give a SOURCE (an image folder, a video or an .mcap bag) and/or "
                      "--odometry FILE --odometry-format tum|kitti|csv")
 GT_FRAME_IDS = {"kitti": "kitti_cam0", "tum": "tum_world"}

@@ -560,9 +560,7 @@ class Recording:
         if self.file._scan is not None:
             yield from it
             return
-        n = 0
-        for m in it:
-            n += 1
+        for n, m in enumerate(it, start=1):
             self.file.read_messages = max(self.file.read_messages, n)
             yield m
 

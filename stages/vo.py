@@ -1,8 +1,8 @@
 """The ``vo`` stage: NeuroSLAM's scanline visual odometry over ``/camera/image``.
 
-The maths lives in ``stages.scanline_vo``; this adapter reads the frame's pixels (decoded once by the runner), picks the ramp mode from the
-frame index (the frame index is the image's index in its source, as NeuroSLAM's ``KEY_POINT_SET``
-expects) and dead-reckons the pose the way NeuroSLAM's main loop does:
+The maths lives in ``stages.scanline_vo``; this adapter reads the frame's pixels (decoded once by the
+runner), picks the ramp mode from the frame index (the frame index is the image's index in its source,
+as NeuroSLAM's ``KEY_POINT_SET`` expects) and dead-reckons the pose the way NeuroSLAM's main loop does:
 ``yaw += dyaw; x += v cos(yaw); y += v sin(yaw); z += dz``.
 """
 
@@ -12,12 +12,13 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar
 
+from pipeline import topics
 from pipeline.stage import FrameInputs, Port, StageError
 from schemas import CompressedImage, Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
 from stages import scanline_vo as svo
 
-ODOMETRY_TOPIC = "/vo/odometry"
-POSE_TOPIC = "/vo/pose"
+ODOMETRY_TOPIC = topics.VO_ODOMETRY
+POSE_TOPIC = topics.VO_POSE
 POSE_FRAME_ID = "odom"
 
 
@@ -38,7 +39,7 @@ class VoStage:
     name: ClassVar[str] = "vo"
     VERSION: ClassVar[int] = 1
     Params: ClassVar[type] = svo.ScanlineVoParams
-    inputs: ClassVar[tuple[Port, ...]] = (Port("/camera/image", CompressedImage),)
+    inputs: ClassVar[tuple[Port, ...]] = (Port(topics.CAMERA_IMAGE, CompressedImage),)
     outputs: ClassVar[tuple[Port, ...]] = (Port(ODOMETRY_TOPIC, VoOdometry), Port(POSE_TOPIC, PoseInFrame))
 
     def setup(self, params: svo.ScanlineVoParams) -> svo.ScanlineVoParams:
@@ -49,7 +50,7 @@ class VoStage:
 
     def step(self, ctx: svo.ScanlineVoParams, state: VoState, inputs: FrameInputs
              ) -> tuple[VoState, dict[str, object]]:
-        gray = inputs.gray("/camera/image")
+        gray = inputs.gray(topics.CAMERA_IMAGE)
         kernels, vo_state = state.kernels, state.vo
         if kernels is None or vo_state is None:
             try:

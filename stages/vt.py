@@ -14,14 +14,15 @@ from typing import ClassVar
 
 import numpy as np
 
+from pipeline import topics
 from pipeline.stage import FrameInputs, Port, StageError
 from schemas import CompressedImage, GcState, HdcState, VtMatch
 from stages import visual_templates as vtm
 from stages.cann import limit_blas_threads
 
-MATCH_TOPIC = "/vt/match"
-HDC_TOPIC = "/hdcn/state"
-GC_TOPIC = "/gcn/state"
+MATCH_TOPIC = topics.VT_MATCH
+HDC_TOPIC = topics.HDCN_STATE
+GC_TOPIC = topics.GCN_STATE
 
 VtParams = vtm.VisualTemplateParams
 
@@ -53,7 +54,7 @@ class VtStage:
     VERSION: ClassVar[int] = 1
     Params: ClassVar[type] = VtParams
     # The template stage at frame k stores the cells' decoded state of frame k-1 (NeuroSLAM's main loop).
-    inputs: ClassVar[tuple[Port, ...]] = (Port("/camera/image", CompressedImage),
+    inputs: ClassVar[tuple[Port, ...]] = (Port(topics.CAMERA_IMAGE, CompressedImage),
                                           Port(HDC_TOPIC, HdcState, lag=1, optional=True),
                                           Port(GC_TOPIC, GcState, lag=1, optional=True))
     outputs: ClassVar[tuple[Port, ...]] = (Port(MATCH_TOPIC, VtMatch),)
@@ -66,7 +67,7 @@ class VtStage:
 
     def step(self, ctx: vtm.VisualTemplateParams, state: VtState, inputs: FrameInputs
              ) -> tuple[VtState, dict[str, object]]:
-        gray = inputs.gray("/camera/image")
+        gray = inputs.gray(topics.CAMERA_IMAGE)
         kernels, bank = state.kernels, state.bank
         if kernels is None or bank is None:
             try:

@@ -14,13 +14,11 @@ import sys
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pytest
 from click.testing import CliRunner
-from helpers import file_payloads, textured, write_folder
+from helpers import textured, write_folder
 
 from pipeline.cli import main
-from pipeline.errors import PipelineError
 from pipeline.recording import Recording, RecordingWriter
 
 REPO = Path(__file__).resolve().parents[1]

@@ -13,7 +13,6 @@ from click.testing import CliRunner
 from helpers import channel_payloads, file_payloads
 
 from pipeline.cli import main
-from pipeline.errors import PipelineError
 from pipeline.recording import Recording
 
 TIMING = {"/vo/timing"}
