@@ -354,15 +354,16 @@ def ingest(source: Path | None, out_path: Path, opts: IngestOptions, *, force: b
         return _ingest_odometry_only(out_path, opts, force, command, progress)
     source = Path(source)
     total: int | None = None
+    bag = None
     video_notes: list[str] = []
     if source.is_dir():
         kind = "image_folder"
         time_source, frames, total = _folder_frames(source, opts)
     elif source.suffix.lower() == ".mcap":
         kind = "mcap"
-        _rec, topic, frames = iter_bag(source, opts.topic)
-        if _rec.recovery:
-            raise PipelineError(f"{_rec.recovery}; refusing to ingest a damaged bag")
+        bag, topic, frames = iter_bag(source, opts.topic)
+        if bag.recovery:
+            raise PipelineError(f"{bag.recovery}; refusing to ingest a damaged bag")
         time_source, frames = _retime(frames, opts, 0.0, f"message stamps of {topic}")
     elif source.suffix.lower() in VIDEO_SUFFIXES:
         kind = "video"
@@ -424,6 +425,8 @@ def ingest(source: Path | None, out_path: Path, opts: IngestOptions, *, force: b
             result.frames += 1
             if progress is not None:
                 progress(1)
+        if bag is not None and bag.recovery:  # a damaged chunk met while reading the bag
+            raise PipelineError(f"{bag.recovery}; refusing to ingest a damaged bag")
         if kitti is not None and seen_count != len(kitti):
             raise PipelineError(f"{opts.gt} has {len(kitti)} poses but the source has {seen_count} frames")
         if track is not None and track.times_ns is None and seen_count != len(track):
