@@ -499,25 +499,26 @@ def test_10_run_of_a_truncated_input_records_it(vo_run: Path, tmp_path: Path) ->
 
 def test_10_ring_coordinates_wrap_in_replays_delta(cells_run: Path, tmp_path: Path) -> None:
     """Defect 10: replay's max |delta| ignored wrap-around on ring coordinates (35.9996 cells reported on
-    a 36-cell ring)."""
+    a 36-cell ring for two positions 0.0004 cells apart across the ring's seam)."""
+    from pipeline import codec
     from pipeline.compare import diff_channel
     from schemas import GcState
 
     r = Recording(cells_run)
-    shifted = tmp_path / "shifted.mcap"
     decode = r.decoder("/gcn/state")
-    from pipeline import codec
+    info = r.channels["/gcn/state"]
 
-    with RecordingWriter(shifted) as w:
-        info = r.channels["/gcn/state"]
-        w.add_channel("/gcn/state", info.schema, metadata=info.metadata)
-        for name, data in r.metadata.items():
-            if name != "pipeline.parent":
-                w.add_metadata(name, data)
-        for m in r.messages(["/gcn/state"]):
-            s = codec.from_proto(GcState, decode(m.data))
-            z = (s.z_cells + 35.9996) % 36.0  # 0.0004 cells the other way round the ring
-            w.write("/gcn/state", GcState(**{**s.__dict__, "z_cells": z}), m.frame, m.log_time)
-    d = diff_channel(r, Recording(shifted), "/gcn/state")
+    def with_z(path: Path, z: float) -> Recording:
+        with RecordingWriter(path) as w:
+            w.add_channel("/gcn/state", info.schema, metadata=info.metadata)
+            for name, data in r.metadata.items():
+                if name != "pipeline.parent":
+                    w.add_metadata(name, data)
+            for m in r.messages(["/gcn/state"]):
+                s = codec.from_proto(GcState, decode(m.data))
+                w.write("/gcn/state", GcState(**{**s.__dict__, "z_cells": z}), m.frame, m.log_time)
+        return Recording(path)
+
+    d = diff_channel(with_z(tmp_path / "a.mcap", 0.0002), with_z(tmp_path / "b.mcap", 35.9998), "/gcn/state")
     z = next(f for f in d.fields if f.field == "z_cells")
-    assert z.max_abs == pytest.approx(0.0004, abs=1e-9)
+    assert z.max_abs == pytest.approx(0.0004, abs=1e-9) and z.frames_differing == 40
