@@ -124,9 +124,11 @@ def _leftovers(folder: Path) -> list[str]:
 
 # --- 1. path traversal ----------------------------------------------------------------------------
 
-@pytest.mark.parametrize("sha", ["../../escaped", "/tmp/issue12-absolute-escape"])
+@pytest.mark.parametrize("sha", ["../../escaped", "ABSOLUTE"])
 def test_1_recorded_model_sha256_cannot_become_a_path(cells_run: Path, tmp_path: Path, sha: str) -> None:
     """Defect 1: replay built <out>/.models/<model_sha256>.npz from metadata unchecked."""
+    if sha == "ABSOLUTE":
+        sha = str(tmp_path / "absolute-escape")
     r = Recording(cells_run)
     stage = dict(r.metadata["pipeline.stage.hdcn"])
     stage["model_sha256"] = sha
