@@ -220,3 +220,25 @@ def test_delta_snapshots_refresh_a_bounded_number_of_poses() -> None:
     refreshed = set(stored[-1].moved_id)
     stale = [i for i in range(len(prev)) if i not in refreshed]
     assert min(moved_by[sorted(refreshed)]) >= max(moved_by[stale], default=0) - 1e-12
+
+
+def test_replay_python_api(chain: dict[str, Path], tmp_path: Path) -> None:
+    """What a sweep calls: recording, stage, overrides, output, only -> what ran and what was dropped."""
+    from pipeline.replay import replay
+
+    full = chain["dir"] / "full.mcap"
+    if not full.exists():
+        _ok("run", chain["odo"], "--stages", "hdcn,gcn,expmap", *NEUROSLAM, "-o", full)
+    notes: list[str] = []
+    res = replay(full, "gcn", overrides={"gcn": {"backend": "cann"}}, output=tmp_path / "a.mcap", only=True,
+                 note=notes.append)
+    assert res.stages == ["gcn"] and res.dropped_stages == ["expmap"]
+    assert set(res.dropped_topics) == {"/expmap/pose", "/expmap/graph", "/expmap/trajectory", "/expmap/timing"}
+    assert any("dropped the downstream results of expmap" in n for n in notes)
+    r = Recording(res.path)
+    assert json.loads(r.metadata["pipeline.stage.gcn"]["params"])["backend"] == "cann"
+    assert res.run.frames == 80
+    res = replay(full, "gcn", sets=["gcn.backend=cann"], output=tmp_path / "b.mcap")
+    assert res.stages == ["gcn", "expmap"] and not res.dropped_stages
+    with pytest.raises(Exception, match="not a stage this replay reruns"):
+        replay(full, "gcn", overrides={"hdcn": {"backend": "cann"}}, output=tmp_path / "c.mcap")
