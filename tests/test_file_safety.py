@@ -223,7 +223,8 @@ def test_4_a_damaged_chunk_is_reported_and_what_precedes_it_recovered(vo_run: Pa
     for args in (["inspect", bad], ["export", bad, "--topic", "/vo/pose", "-o", tmp_path / "p.csv"],
                  ["run", bad, "--stages", "vo", "-o", tmp_path / "r.mcap"],
                  ["replay", bad, "--stage", "vo", "-o", tmp_path / "rp.mcap"],
-                 ["eval", bad], ["flatten", bad, "-o", tmp_path / "f.mcap"]):
+                 ["eval", bad], ["flatten", bad, "-o", tmp_path / "f.mcap"],
+                 ["view", bad, "--save", tmp_path / "v.rrd"]):
         code, _o, err = _cli(*args)
         assert "Traceback" not in err, (args, err)
         if code != 0:  # eval may find too little left to align; still one line

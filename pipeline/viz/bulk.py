@@ -77,6 +77,9 @@ def paint_recordings(paths: list[Path], stream: Stream, warn: Any = None) -> Vie
     roots = [""] if len(paths) == 1 else [f"/{label}" for label in labels]
     channels = [_channels(rec) for rec in opened]
     collected = [_collect(rec, ch) for rec, ch in zip(opened, channels, strict=True)]
+    for rec in opened:  # damage found while reading (a chunk failing its CRC): painted up to it, said once
+        if rec.damage is not None and warn is not None:
+            warn(rec.damage.text() + "; painted what precedes it")
     firsts = [times[0] for c in collected for _f, times, _d in c.values() if times]
     kinds = {time_kind(t) for t in firsts}
     # One timeline cannot mix dates and durations: side-by-side runs fall back to durations.
