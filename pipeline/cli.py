@@ -30,6 +30,9 @@ class _Group(click.Group):
         except KeyboardInterrupt as exc:
             click.echo(f"interrupted{': ' + str(exc) if str(exc) else ''}", err=True)
             sys.exit(130)
+        except BrokenPipeError:  # `pipeline inspect X | head`: the reader has gone, nothing to say
+            sys.stderr.close()
+            sys.exit(1)
         except OSError as exc:  # a read-only folder, a full disk, a file-size limit: one line, no traceback
             where = f" {exc.filename}" if exc.filename else ""
             click.echo(f"error:{where} {exc.strerror or exc}", err=True)
