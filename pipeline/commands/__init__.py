@@ -4,4 +4,4 @@
 ``pipeline --help`` remains instant.
 """
 
-COMMAND_MODULES: tuple[str, ...] = ("evaluate", "view", "synth", "demo")
+COMMAND_MODULES: tuple[str, ...] = ("evaluate", "view", "synth", "demo", "sweep")
