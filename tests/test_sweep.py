@@ -68,7 +68,7 @@ def _table(folder: Path) -> list[dict[str, str]]:
 
 def _eval_rmse(tmp: Path, run: Path) -> float:
     out = tmp / f"{run.stem}.json"
-    result = CliRunner().invoke(main, ["eval", str(run), "--json", str(out)])
+    result = CliRunner().invoke(main, ["eval", str(run), "--json", str(out), "--force"])
     assert result.exit_code == 0, result.output
     return next(r["rmse_m"] for r in json.loads(out.read_text()) if r["trajectory"] == "expmap")
 
@@ -192,7 +192,7 @@ def test_grid_of_a_range_needs_points(route: Path, tmp_path: Path) -> None:
         load_spec(_spec(tmp_path / "g.toml", route, '"expmap.threshold" = { uniform = [1, 2] }', 'algorithm = "grid"'))
     spec = load_spec(_spec(tmp_path / "g2.toml", route, '"expmap.threshold" = { loguniform = [1, 100], grid = 3 }\n'
                            '"expmap.loops" = { int = [2, 4] }', 'algorithm = "grid"'))
-    assert [d.grid_values() for d in spec.space] == [[1.0, 10.000000000000002, 100.0], [2, 3, 4]]
+    assert [d.grid_values() for d in spec.space] == [[1.0, 10.0, 100.0], [2, 3, 4]]
     assert spec.total_trials() == 9
 
 

@@ -46,7 +46,8 @@ def load_log(folder: Path) -> list[dict[str, Any]]:
     try:
         rows = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise PipelineError(f"{path}: cannot read the earlier sweep's trials ({exc}); move it away to start anew") from None
+        raise PipelineError(f"{path}: cannot read the earlier sweep's trials ({exc}); move it away to start "
+                            f"anew") from None
     if not isinstance(rows, list) or not all(isinstance(r, dict) and "params" in r for r in rows):
         raise PipelineError(f"{path}: not a sweep's trial log; move it away to start anew")
     return rows
