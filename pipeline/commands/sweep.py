@@ -71,5 +71,7 @@ def command(spec_path: Path | None, output: Path | None, trials: int | None, max
     params = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in result.best["params"].items())
     click.echo(f"best: trial {result.best['trial']}, {spec.objective.metric} {result.best['objective']:.4g}{was}; "
                f"{params}")
-    click.echo(f"wrote {folder}/: trials.csv, best.toml (pipeline run REC --stages {','.join(result.stages)} "
-               f"--preset {folder / 'best.toml'}), objective.png, best_trajectory.png")
+    written = ", ".join(sorted(p.name + ("/" if p.is_dir() else "") for p in folder.iterdir()
+                               if not p.name.startswith(".") and p.name != "trials.json"))
+    click.echo(f"wrote {folder}/: {written}; reproduce the best trial with: pipeline run REC --stages "
+               f"{','.join(result.stages)} --preset {folder / 'best.toml'}")

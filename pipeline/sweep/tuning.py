@@ -21,13 +21,13 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TextIO
 
 from pipeline.errors import PipelineError
 from pipeline.sweep import require_ray, results
-from pipeline.sweep.measure import TrialPlan, measure, plain_params
+from pipeline.sweep.measure import STATUSES, TrialPlan, measure, plain_params
 from pipeline.sweep.spec import SweepSpec, params_key
 
 _QUIET_ENV = {
@@ -53,24 +53,23 @@ class SweepResult:
 
 
 class Progress:
-    """One line, rewritten in place on a terminal: trials done, running, failed and the best so far.
-    Silent when the stream is not a terminal (CI, pipes)."""
+    """One line, rewritten in place on stderr: trials done, running, failed and the best so far; silent
+    unless ``enabled`` (a terminal). It holds no stream, so Tune can ship it with the callback."""
 
-    def __init__(self, total: int, metric: str, stream: TextIO | None) -> None:
-        self.total, self.metric = total, metric
-        self.stream = stream if stream is not None and stream.isatty() else None
+    def __init__(self, total: int, metric: str, enabled: bool) -> None:
+        self.total, self.metric, self.enabled = total, metric, enabled
 
     def show(self, done: int, running: int, failed: int, best: dict[str, Any] | None) -> None:
-        if self.stream is None:
+        if not self.enabled:
             return
         best_text = f"; best {self.metric} {best['objective']:.4g} (trial {best['trial']})" if best else ""
-        self.stream.write(f"\rsweep: {done}/{self.total} done, {running} running, {failed} failed{best_text}\033[K")
-        self.stream.flush()
+        sys.stderr.write(f"\rsweep: {done}/{self.total} done, {running} running, {failed} failed{best_text}\033[K")
+        sys.stderr.flush()
 
     def close(self) -> None:
-        if self.stream is not None:
-            self.stream.write("\n")
-            self.stream.flush()
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
 
 
 def prepare(spec: SweepSpec, folder: Path, resume: bool) -> tuple[TrialPlan, list[str], float | None]:
@@ -139,15 +138,15 @@ def _ray_init(address: str | None, max_concurrent: int) -> bool:
     return True
 
 
-def _code_modules() -> list[Any]:
-    """The project's packages, shipped to a cluster's workers by Ray (they need its dependencies)."""
+def _code_modules() -> list[str]:
+    """The project's package folders, shipped to a cluster's workers by Ray (they need its dependencies)."""
     import configs
     import models
     import pipeline
     import schemas
     import stages
 
-    return [pipeline, stages, schemas, configs, models]
+    return [str(Path(m.__file__).parent) for m in (pipeline, stages, schemas, configs, models)]
 
 
 def _param_space(spec: SweepSpec) -> dict[str, Any]:
@@ -202,6 +201,10 @@ def run_sweep(spec: SweepSpec, folder: Path, *, address: str | None = None, resu
     check_folder(folder, resume)
     folder.mkdir(parents=True, exist_ok=True)
     plan, stages, baseline = prepare(spec, folder, resume)
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    # On a cluster a trial's recordings are on the node that ran it: keep them only when asked (the
+    # results folder must then be shared storage); locally the driver keeps the best one for its plot.
+    plan = replace(plan, keep_outputs=address is None or spec.keep > 0)
     for var, value in _QUIET_ENV.items():
         os.environ.setdefault(var, value)
     for name in ("ray", "ray.tune", "ray.train", "ray.data"):
@@ -210,7 +213,7 @@ def run_sweep(spec: SweepSpec, folder: Path, *, address: str | None = None, resu
 
     total = spec.total_trials()
     rows: list[dict[str, Any]] = []
-    progress = Progress(total, spec.objective.metric, stream)
+    progress = Progress(total, spec.objective.metric, stream is not None and stream.isatty())
     if not resume:
         shutil.rmtree(folder / results.TRIALS_DIR, ignore_errors=True)
 
@@ -246,19 +249,12 @@ def run_sweep(spec: SweepSpec, folder: Path, *, address: str | None = None, resu
             self._show()
 
         def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-            last = dict(trial.last_result or {})
-            outcome = {k: last.get(k) for k in ("status", "objective", "score", "metrics", "error", "wall_s",
-                                                "resumed")}
-            if outcome["status"] not in ("ok", "infeasible", "failed"):
-                outcome.update(status="failed", error="the trial reported no result", metrics={})
-            self._land(trials, trial, outcome)
+            outcome = _reported(trial.last_result)
+            self._land(trials, trial, outcome or _worker_failure("the trial reported no result"))
 
         def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
             # A worker that died (out of memory, a crash in native code): measure() catches the rest.
-            text = (trial.get_error() or "").strip().splitlines()
-            error = next((line for line in reversed(text) if line.strip()), "the trial's worker failed")
-            self._land(trials, trial, {"status": "failed", "objective": None, "score": None, "metrics": {},
-                                       "error": error.strip(), "wall_s": None, "resumed": False})
+            self._land(trials, trial, _worker_failure(trial.get_error()))
 
         def _show(self) -> None:
             failed = sum(r["status"] == "failed" for r in rows)
@@ -266,7 +262,8 @@ def run_sweep(spec: SweepSpec, folder: Path, *, address: str | None = None, resu
             progress.show(len(rows), len(self.running), failed, best[0] if best else None)
 
     started = time.perf_counter()
-    we_started = _ray_init(address or os.environ.get("RAY_ADDRESS"), spec.max_concurrent)
+    interrupted = False
+    we_started = _ray_init(address, spec.max_concurrent)
     storage = Path(tempfile.mkdtemp(prefix="ray-", dir=folder))
     try:
         search_alg, samples, concurrent = _search(spec)
@@ -279,8 +276,13 @@ def run_sweep(spec: SweepSpec, folder: Path, *, address: str | None = None, resu
             run_config=tune.RunConfig(name="sweep", storage_path=str(storage.resolve()), verbose=0,
                                       callbacks=[Recorder()], log_to_file=False,
                                       failure_config=tune.FailureConfig(max_failures=0)))
-        with contextlib.redirect_stdout(io.StringIO()):  # Tune's banners; our progress line is on stderr
-            tuner.fit()
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # Tune's banners; our progress line is on stderr
+                grid = tuner.fit()
+            # The table comes from Tune's own results: with ray:// the callback runs on the cluster's head.
+            rows[:] = _grid_rows(plan, grid) or rows
+        except KeyboardInterrupt:
+            interrupted = True  # the rows that landed are written below; --resume continues
     finally:
         progress.close()
         shutil.rmtree(storage, ignore_errors=True)
@@ -291,7 +293,38 @@ def run_sweep(spec: SweepSpec, folder: Path, *, address: str | None = None, resu
     wall = time.perf_counter() - started
     complete = len(rows) >= total
     best = _finish(spec, folder, rows, stages, baseline, total)
+    if interrupted:
+        raise KeyboardInterrupt(f"{len(rows)} of {total} trials are in {folder}; --resume continues the sweep")
     return SweepResult(folder, sorted(rows, key=lambda r: r["trial"]), stages, baseline, wall, best, complete)
+
+
+def _reported(metrics: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The outcome a trial reported (``measure``'s keys), or None when it reported none."""
+    metrics = metrics or {}
+    if metrics.get("status") not in STATUSES:
+        return None
+    return {k: metrics.get(k) for k in ("status", "objective", "score", "metrics", "error", "wall_s", "resumed")}
+
+
+def _worker_failure(error: Any) -> dict[str, Any]:
+    """The outcome of a trial whose worker died: the last line of Ray's error text."""
+    text = str(error or "").strip().splitlines()
+    line = next((x.strip() for x in reversed(text) if x.strip()), "the trial's worker failed")
+    return {"status": "failed", "objective": None, "score": None, "metrics": {}, "error": line, "wall_s": None,
+            "resumed": False}
+
+
+def _grid_rows(plan: TrialPlan, grid: Any) -> list[dict[str, Any]]:
+    """One row per trial that ran, numbered in creation order (the order Tune lists them in)."""
+    rows = []
+    for number, result in enumerate(grid):
+        outcome = _reported(result.metrics)
+        if outcome is None and result.error is not None:
+            outcome = _worker_failure(result.error)
+        if outcome is None:
+            continue  # never started (the sweep was stopped)
+        rows.append({"trial": number, "params": plain_params(plan, result.config), **outcome})
+    return rows
 
 
 def _finish(spec: SweepSpec, folder: Path, rows: list[dict[str, Any]], stages: list[str], baseline: float | None,
