@@ -183,6 +183,15 @@ def test_spec_errors_are_one_line(route: Path, tmp_path: Path, space: str, messa
     assert result.exit_code == 1 and message in result.output and len(result.output.strip().splitlines()) == 1
 
 
+def test_a_metric_eval_does_not_report_is_refused_before_ray_starts(route: Path, tmp_path: Path) -> None:
+    pytest.importorskip("ray.tune", reason="the sweep extra is not installed (pip install -e '.[sweep]')")
+    spec = _spec(tmp_path / "m.toml", route, '"expmap.threshold" = { uniform = [1, 2] }', 'algorithm = "random"',
+                 'constraints = ["closure_precisoin >= 0.99"]')
+    result = CliRunner().invoke(main, ["sweep", str(spec), "-o", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert "metric 'closure_precisoin' is not in the eval result" in result.output and "rmse_m" in result.output
+
+
 def test_grid_of_a_range_needs_points(route: Path, tmp_path: Path) -> None:
     from pipeline.sweep.spec import SpecError, load_spec
 

@@ -11,7 +11,6 @@ import dataclasses
 import json
 import math
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -132,11 +131,9 @@ class SweepSpec:
 
 
 def _field_types(stage: str) -> dict[str, Any]:
-    from pipeline import registry
+    from pipeline import config, registry
 
-    cls = registry.get(stage)
-    hints = typing.get_type_hints(cls.Params)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls.Params)}
+    return config._field_types(registry.get(stage).Params)
 
 
 def _numbers(where: str, value: Any, count: int) -> list[float]:

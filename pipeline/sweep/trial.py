@@ -20,6 +20,15 @@ _NOT_METRICS = {"frames", "matched", "time_cost_s", "scale"}
 """Numeric eval fields that describe the run rather than its accuracy (kept out of the table)."""
 
 
+GT_TOPIC = "/groundtruth/pose"
+
+
+def has_groundtruth(recording: Path) -> bool:
+    from pipeline.recording import Recording
+
+    return GT_TOPIC in Recording(recording).channels
+
+
 def recorded_stages(recording: Path) -> dict[str, dict[str, str]]:
     from pipeline import provenance
     from pipeline.recording import Recording

@@ -28,6 +28,7 @@ from typing import Any, TextIO
 from pipeline.errors import PipelineError
 from pipeline.sweep import require_ray, results
 from pipeline.sweep.measure import STATUSES, TrialPlan, measure, plain_params
+from pipeline.sweep.objective import TrialError
 from pipeline.sweep.spec import SweepSpec, params_key
 
 _QUIET_ENV = {
@@ -74,7 +75,7 @@ class Progress:
 
 def prepare(spec: SweepSpec, folder: Path, resume: bool) -> tuple[TrialPlan, list[str], float | None]:
     """The plan every trial shares, the rerun stages, and the objective of the recordings as recorded."""
-    from pipeline.sweep.trial import eval_metrics, plan_stages, recorded_stages
+    from pipeline.sweep.trial import GT_TOPIC, eval_metrics, has_groundtruth, plan_stages, recorded_stages
 
     stems = [r.stem for r in spec.recordings]
     if len(set(stems)) != len(stems):
@@ -93,12 +94,23 @@ def prepare(spec: SweepSpec, folder: Path, resume: bool) -> tuple[TrialPlan, lis
         absent = sorted(set(stages) - set(recorded_stages(rec)))
         if absent:
             raise PipelineError(f"{rec} has no recorded stage {', '.join(absent)} to replay")
+    for rec in spec.recordings:
+        if not has_groundtruth(rec):
+            raise PipelineError(f"{rec} has no ground truth ({GT_TOPIC}) to score trials against; "
+                                f"ingest it with --gt")
+    # The recordings as recorded: the baseline, and an early word on a metric eval does not report
+    # (every trial would fail on it).
+    parents = [eval_metrics(r, spec.trajectory) for r in spec.recordings]
     baseline = None
+    for name in [spec.objective.metric, *[c.metric for c in spec.constraints]]:
+        absent = [str(r) for r, m in zip(spec.recordings, parents) if name not in m]
+        if absent:
+            raise PipelineError(f"{spec.path}: metric {name!r} is not in the eval result of {absent[0]} "
+                                f"(it holds: {', '.join(sorted(parents[0]))})")
     try:
-        baseline = spec.objective.value([eval_metrics(r, spec.trajectory) for r in spec.recordings])
-    except PipelineError as exc:
-        if "ground truth" in str(exc) or "groundtruth" in str(exc):
-            raise
+        baseline = spec.objective.value(parents)
+    except TrialError:
+        pass  # not finite as recorded; the trials may still be
     cache = {}
     if resume:
         cache = {params_key(r["params"]): {k: v for k, v in r.items() if k not in ("trial", "params")}
