@@ -49,6 +49,8 @@ def command(spec_path: Path | None, output: Path | None, trials: int | None, max
     spec = sweep_spec.load_spec(spec_path).with_overrides(trials=trials, max_concurrent=max_concurrent, seed=seed,
                                                           keep=keep)
     folder = output or spec.output or Path("sweeps") / spec_path.stem
+    if trials is not None and spec.algorithm == "grid":
+        click.echo(f"note: a grid search runs every grid point ({spec.total_trials()}); --trials is ignored", err=True)
     click.echo(f"sweep {spec_path}: {spec.total_trials()} {spec.algorithm} trials of {describe_space(spec)}; "
                f"{spec.objective.metric} ({spec.objective.reduce}, {spec.objective.goal}) on "
                f"{len(spec.recordings)} recording(s); {spec.max_concurrent} at once", err=True)

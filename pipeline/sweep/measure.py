@@ -63,7 +63,7 @@ def one_line(exc: BaseException) -> str:
     return message if isinstance(exc, PipelineError) else f"{type(exc).__name__}: {message}"
 
 
-def measure(plan: TrialPlan, params: dict[str, Any], trial_dir: Path, number: str = "") -> dict[str, Any]:
+def measure(plan: TrialPlan, params: dict[str, Any], trial_dir: Path) -> dict[str, Any]:
     """Run one trial: ``{"status", "objective", "score", "metrics", "error", "wall_s", "resumed"}``."""
     cached = plan.cache.get(params_key(params))
     if cached is not None:
@@ -73,9 +73,9 @@ def measure(plan: TrialPlan, params: dict[str, Any], trial_dir: Path, number: st
     try:
         metrics = []
         for rec in plan.recordings:
-            command = (f"pipeline sweep {plan.spec_path} (trial {number}; as "
-                       + shlex.join(["pipeline", "run", rec, "--stages", ",".join(plan.stages),
-                                     *[a for s in sets for a in ("--set", s)]]) + ")")
+            # What the trial is: the stages replayed from their recorded parameters, with these --set values.
+            command = (f"pipeline sweep {plan.spec_path}: replay {shlex.quote(rec)} stages {','.join(plan.stages)} "
+                       + shlex.join([a for s in sets for a in ("--set", s)]))
             metrics.append(_run_one(plan, Path(rec), params, trial_dir, command))
         objective = plan.objective.value(metrics)
         broken = [str(c) for c in plan.constraints if not c.holds(metrics)]

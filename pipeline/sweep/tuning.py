@@ -202,7 +202,7 @@ def _trainable(config: dict[str, Any], plan: TrialPlan) -> None:
 
     trial_id = tune.get_context().get_trial_id()
     params = plain_params(plan, config)
-    outcome = measure(plan, params, Path(plan.folder) / results.TRIALS_DIR / f".{trial_id}", trial_id)
+    outcome = measure(plan, params, Path(plan.folder) / results.TRIALS_DIR / f".{trial_id}")
     tune.report(outcome)
 
 
