@@ -8,7 +8,11 @@ eval gain their own Python APIs, only this module changes.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
 import math
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -87,11 +91,33 @@ def run_trial(recording: Path, stages: list[str], overrides: dict[str, dict[str,
     return eval_metrics(out_path, trajectory)
 
 
-def _evaluate(path: Path, trajectory: str) -> tuple[dict[str, Any], Any, Any]:
-    """(eval row as ``pipeline eval --json`` writes it, ground-truth xyz, aligned estimate xyz)."""
+def eval_metrics(path: Path, trajectory: str = "expmap") -> dict[str, float]:
+    """Every numeric accuracy figure ``pipeline eval --json`` reports for ``trajectory``: the eval command
+    itself, run in this process, so whatever eval reports (new metrics included) is a sweep's metric."""
+    import click
+
+    from pipeline.commands import evaluate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "eval.json"
+        try:
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                evaluate.command.main([str(path), "--json", str(out)], standalone_mode=False)
+        except click.ClickException as exc:
+            raise PipelineError(f"eval {path}: {exc.format_message()}") from None
+        rows = json.loads(out.read_text())
+    row = next((r for r in rows if r.get("trajectory") == trajectory), None)
+    if row is None:
+        raise PipelineError(f"{path} has no {trajectory} trajectory to evaluate (has: "
+                            f"{', '.join(sorted(r.get('trajectory', '?') for r in rows))})")
+    return {k: (float(v) if v is not None else math.nan) for k, v in row.items()
+            if k not in _NOT_METRICS and (v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)))}
+
+
+def aligned_trajectory(path: Path, trajectory: str = "expmap") -> tuple[np.ndarray, np.ndarray]:
+    """(ground-truth xyz, Sim(3)-aligned ``trajectory`` xyz) of the paired poses, for the results plot."""
     from pipeline import evaluate as ev
     from pipeline import trajectories as tj
-    from pipeline.commands.evaluate import Row
     from pipeline.recording import Recording
 
     rec = Recording(path)
@@ -100,27 +126,8 @@ def _evaluate(path: Path, trajectory: str) -> tuple[dict[str, Any], Any, Any]:
         raise PipelineError(f"{path} has no {trajectory} trajectory (has: {', '.join(sorted(found))})")
     gt = tj.recording_groundtruth(rec)
     poses, topic = found[trajectory]
-    by = "frame" if gt.by_frame else "time"
-    ri, ei = ev.associate(gt.poses, poses, by, 10_000_000)
     try:
-        result = ev.evaluate_pairs(gt.poses, poses, ri, ei, "sim3")
+        result = ev.evaluate(gt.poses, poses, by="frame" if gt.by_frame else "time")
     except ValueError as exc:
         raise PipelineError(f"{path}:{topic}: {exc}") from None
-    row = Row(run=path.stem, recording=str(path), trajectory=trajectory, topic=topic, backends=tj.backends(rec),
-              groundtruth=gt.source, align="sim3", associate=by, frames=len(poses), matched=result.matched,
-              time_cost_s=None, path_length_m=result.path_length, mae_m=result.mae, rmse_m=result.rmse,
-              mte_m=result.mte, ate_rmse_m=result.ate_rmse, rpe_rmse_m=result.rpe_rmse, scale=result.alignment.scale)
-    return row.as_json(), result.ref_xyz, result.aligned_xyz
-
-
-def eval_metrics(path: Path, trajectory: str = "expmap") -> dict[str, float]:
-    """Every numeric accuracy figure eval reports for ``trajectory`` (names as in ``pipeline eval --json``)."""
-    row, _gt, _est = _evaluate(path, trajectory)
-    return {k: (float(v) if v is not None else math.nan) for k, v in row.items()
-            if k not in _NOT_METRICS and (v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)))}
-
-
-def aligned_trajectory(path: Path, trajectory: str = "expmap") -> tuple[np.ndarray, np.ndarray]:
-    """(ground-truth xyz, Sim(3)-aligned ``trajectory`` xyz) of the paired poses, for the results plot."""
-    _row, gt, est = _evaluate(path, trajectory)
-    return np.asarray(gt), np.asarray(est)
+    return np.asarray(result.ref_xyz), np.asarray(result.aligned_xyz)
