@@ -155,6 +155,14 @@ def keep_best(folder: Path, rows: list[dict[str, Any]], objective: Objective, ke
         root.rmdir()
 
 
+def drop_unfinished(folder: Path) -> None:
+    """Remove the staging folders (``trials/.ID``) of trials that never landed (a stopped sweep)."""
+    root = folder / TRIALS_DIR
+    for child in root.iterdir() if root.is_dir() else ():
+        if child.name.startswith("."):
+            shutil.rmtree(child, ignore_errors=True)
+
+
 def plot_objective(path: Path, spec: SweepSpec, rows: list[dict[str, Any]], baseline: float | None) -> None:
     """The objective against each swept parameter (failed trials left out, infeasible ones hollow)."""
     from pipeline.plot import _matplotlib

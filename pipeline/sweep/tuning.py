@@ -345,6 +345,7 @@ def _finish(spec: SweepSpec, folder: Path, rows: list[dict[str, Any]], stages: l
     from pipeline.sweep.trial import recorded_stages
 
     results.write_table(folder, spec, rows)
+    results.drop_unfinished(folder)
     ranked = results.ranked(rows, spec.objective)
     best = ranked[0] if ranked else None
     if best is not None:
