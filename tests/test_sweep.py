@@ -229,3 +229,19 @@ def test_example_spec_parses(tmp_path: Path) -> None:
     assert spec.recordings == ((demo / "learned.mcap").resolve(),)
     assert [d.name for d in spec.space] == ["expmap.template_threshold", "expmap.mu_gc", "expmap.mu_hdc"]
     assert (spec.algorithm, spec.trials, spec.objective.metric) == ("optuna", 24, "rmse_m")
+
+
+def test_objective_reduces_over_recordings_and_constraints_hold_on_each() -> None:
+    from pipeline.sweep.objective import Constraint, Objective, TrialError, reduced_metrics
+
+    runs = [{"rmse_m": 1.0, "closure_precision": 1.0}, {"rmse_m": 3.0, "closure_precision": 0.98}]
+    assert Objective("rmse_m").value(runs) == 2.0
+    assert Objective("rmse_m", reduce="max").value(runs) == 3.0
+    assert Objective("closure_precision", goal="maximize").better(0.99, 0.98)
+    assert Constraint.parse("closure_precision >= 0.98").holds(runs)
+    assert not Constraint.parse("closure_precision >= 0.99").holds(runs)  # the mean 0.99 would pass
+    assert reduced_metrics(runs) == {"rmse_m": 2.0, "closure_precision": 0.99}
+    with pytest.raises(TrialError, match="not a finite number"):
+        Objective("rmse_m").value([{"rmse_m": float("nan")}])
+    with pytest.raises(PipelineError, match="expected 'METRIC OP NUMBER'"):
+        Constraint.parse("closure_precision => 0.99")
