@@ -1,9 +1,8 @@
-"""The sweep's one adapter to today's replay and eval code: every call into their internals is here.
+"""The sweep's one adapter to replay and eval: every call into them is here.
 
 A trial is a replay: the stages it reruns start from the recording's recorded parameters, take the
 trial's overrides, and read every other channel as recorded (a sweep of ``expmap.*`` never reruns
-``vo``). Its metrics are those ``pipeline eval --json`` reports for one trajectory. When replay and
-eval gain their own Python APIs, only this module changes.
+``vo``). Its metrics are those ``pipeline eval --json`` reports for one trajectory.
 """
 
 from __future__ import annotations
@@ -41,53 +40,36 @@ def recorded_stages(recording: Path) -> dict[str, dict[str, str]]:
 
 
 def plan_stages(recording: Path, swept: list[str]) -> list[str]:
-    """The stages a trial reruns: each swept stage and every recorded stage downstream of it, in run order."""
+    """The stages a trial reruns: the earliest swept stage and every recorded stage downstream of it,
+    in run order (what ``pipeline replay`` reruns); every swept stage must be among them."""
     from pipeline import registry
-    from pipeline.cli import _downstream
+    from pipeline.replay import downstream
 
     recorded = sorted(recorded_stages(recording))
     absent = [s for s in swept if s not in recorded]
     if absent:
         raise PipelineError(f"{recording} has no recorded stage {', '.join(absent)} to replay (recorded: "
                             f"{', '.join(recorded) or 'none'}); run it with `pipeline run --stages ...` first")
-    names = {n for s in swept for n in _downstream(s, recorded)}
-    return [cls.name for cls in registry.order([registry.get(n) for n in names])]
-
-
-def trial_params(recording: Path, stages: list[str], overrides: dict[str, dict[str, Any]],
-                 out_path: Path) -> list[tuple[type, Any]]:
-    """(stage class, params) of each rerun stage: recorded parameters plus ``overrides``; weights the
-    recording carries are used where the file its parameters name is gone (as replay does, extracting
-    them beside ``out_path``)."""
-    from pipeline import config, registry
-    from pipeline.cli import _recorded_weights
-    from pipeline.recording import Recording
-
-    rec = Recording(recording)
-    recorded = recorded_stages(recording)
-    absent = [s for s in stages if s not in recorded]
-    if absent:
-        raise PipelineError(f"{recording} has no recorded stage {', '.join(absent)} (recorded: "
-                            f"{', '.join(sorted(recorded)) or 'none'})")
-    staged = []
-    for name in stages:
-        cls = registry.get(name)
-        mine = overrides.get(name, {})
-        params = config.params_from_json(cls.Params, name, recorded[name].get("params", "{}"), dict(mine))
-        staged.append((cls, _recorded_weights(rec, name, recorded[name], params, "weights" in mine, out_path)))
-    return staged
+    first = registry.order([registry.get(s) for s in swept])[0].name
+    names = downstream(first, recorded)
+    apart = [s for s in swept if s not in names]
+    if apart:
+        raise PipelineError(f"{recording}: swept stage {', '.join(apart)} is not downstream of {first}, so one "
+                            f"replay cannot rerun both; sweep them separately")
+    return names
 
 
 def run_trial(recording: Path, stages: list[str], overrides: dict[str, dict[str, Any]], out_path: Path, *,
               command: str, trajectory: str = "expmap") -> dict[str, float]:
-    """Replay ``stages`` of ``recording`` with ``overrides`` into ``out_path``; the eval metrics of
-    ``trajectory`` against the recording's ground truth."""
-    from pipeline.recording import Recording
-    from pipeline.runner import run_stages
+    """Replay ``stages`` of ``recording`` with ``overrides`` into ``out_path`` (a layered child: only the
+    rerun channels are written); the eval metrics of ``trajectory`` against the recording's ground truth."""
+    from pipeline.replay import replay
 
-    staged = trial_params(recording, stages, overrides, out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    run_stages(Recording(recording), out_path, staged, command=command, force=True)
+    result = replay(recording, stages[0], overrides=overrides, output=out_path, force=True, command=command)
+    if result.stages != list(stages):
+        raise PipelineError(f"{recording}: replay of {stages[0]} reran {', '.join(result.stages)}, the sweep "
+                            f"planned {', '.join(stages)}")
     return eval_metrics(out_path, trajectory)
 
 
