@@ -450,29 +450,37 @@ _NETWORK = click.Choice(["hdcn", "gcn"])
 
 @main.command()
 @click.argument("network", type=_NETWORK)
-@click.option("--epochs", type=int, default=200, show_default=True)
-@click.option("--sequences", type=int, default=12, show_default=True, help="Training sequences per epoch.")
+@click.option("--teacher", default="paper", show_default=True,
+              help="Teacher: paper, brainpy-example, or a TOML file of CANN parameters.")
+@click.option("--cells", type=click.IntRange(min=9), default=37, show_default=True,
+              help="Neurons per ring (the paper: 25, 37, 49).")
+@click.option("--sequences", type=int, default=300, show_default=True,
+              help="Teacher sequences made once (80 % train, 20 % validation).")
+@click.option("--epochs-input", type=int, default=20, show_default=True, help="Stage 1: input net to the stimulus.")
+@click.option("--epochs", type=int, default=80, show_default=True, help="Stage 2: LSTM to the teacher's activity.")
+@click.option("--epochs-joint", type=int, default=40, show_default=True, help="Stage 3: both together (0: skip).")
+@click.option("--batch", "batch_size", type=int, default=4, show_default=True, help="Sequences per Adam step.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--lr", type=float, default=3e-3, show_default=True, help="Adam learning rate.")
+@click.option("--lr", type=float, default=1e-2, show_default=True, help="OneCycle peak learning rate.")
 @click.option("--fidelity-sequences", type=int, default=20, show_default=True,
               help="Fresh test sequences scored for the training record.")
-@click.option("--pool", type=int, default=0, show_default=True,
-              help="gcn: label this many teacher sequences once and sample epochs from them (0: fresh).")
 @click.option("-o", "--output", type=click.Path(path_type=Path),
               help="Weights file [default: models/NETWORK.npz in the package].")
 @click.option("--force", is_flag=True, help="Overwrite existing weights and record.")
-def train(network: str, epochs: int, sequences: int, seed: int, lr: float, fidelity_sequences: int,
-          pool: int, output: Path | None, force: bool) -> None:
-    """Generate teacher data and train HDCN or GCN (needs the train extra)."""
+def train(network: str, teacher: str, cells: int, sequences: int, epochs_input: int, epochs: int,
+          epochs_joint: int, batch_size: int, seed: int, lr: float, fidelity_sequences: int,
+          output: Path | None, force: bool) -> None:
+    """Generate teacher data and train HDCN or GCN stage-wise (needs the train extra)."""
     from models import shipped
     from pipeline.train_cells import TrainRecipe, record_path, train_network
 
-    if epochs < 1 or sequences < 1:
-        raise PipelineError("--epochs and --sequences must be at least 1")
+    if min(epochs_input, epochs) < 1 or sequences < 2 or epochs_joint < 0 or batch_size < 1:
+        raise PipelineError("--epochs-input/--epochs/--batch must be at least 1, --sequences at least 2")
     out = output or shipped(network)
-    recipe = TrainRecipe(network, epochs=epochs, sequences=sequences, lr=lr, seed=seed,
-                         fidelity_sequences=fidelity_sequences, pool=pool)
-    with _progress(epochs, f"train {network}") as bar:
+    recipe = TrainRecipe(network, teacher=teacher, cells=cells, sequences=sequences, epochs_input=epochs_input,
+                         epochs=epochs, epochs_joint=epochs_joint, batch_size=batch_size, lr=lr, seed=seed,
+                         fidelity_sequences=fidelity_sequences)
+    with _progress(epochs_input + epochs + epochs_joint, f"train {network}") as bar:
         record = train_network(recipe, out, force=force, command=_command_line(), progress=bar)
     click.echo(f"wrote {out} (sha256 {record['weights_sha256'][:12]}) and {record_path(out)} "
                f"in {record['wall_s']:.0f} s; final validation loss {record['val_loss'][-1]:.3g}")
@@ -484,29 +492,60 @@ def _print_fidelity(network: str, fid: dict[str, Any]) -> None:
     for label, f in rows:
         click.echo(f"{network} {label}mean {f['mean_abs_deg']:.3f} deg, p99 {f['p99_abs_deg']:.3f} deg, "
                    f"max {f['max_abs_deg']:.3f} deg over {f['sequences']} sequences, {f['steps']} steps")
+    corr = fid.get("activity_corr")
+    click.echo(f"{network} teacher {fid.get('teacher', '?')}, {fid.get('cells', '?')} cells; activity correlation "
+               + (f"{corr:.5f}" if corr is not None else "n/a (this network outputs no activity)"))
 
 
 @main.command()
 @click.argument("network", type=_NETWORK)
-@click.option("--weights", type=click.Path(path_type=Path), help="Weights file [default: shipped].")
+@click.option("--weights", help="Weights file or shipped variant (e.g. brainpy-example, paper-25) [default: shipped].")
+@click.option("--teacher", help="Teacher to compare with (paper, brainpy-example, FILE.toml) [default: the "
+              "one recorded in the weights].")
+@click.option("--cells", type=click.IntRange(min=9), help="Neurons per ring of --teacher [default: the weights'].")
 @click.option("--sequences", type=int, default=20, show_default=True)
 @click.option("--length", type=int, help="Steps per sequence [default: random in 3750-5000].")
 @click.option("--seed", type=int, default=1, show_default=True)
 @click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write the figures as JSON.")
-def fidelity(network: str, weights: Path | None, sequences: int, length: int | None, seed: int,
-             json_path: Path | None) -> None:
+@click.option("--plot", "plot_dir", type=click.Path(path_type=Path),
+              help="Draw the paper's Figs. 6-9 from these sequences into this folder (needs matplotlib).")
+@click.option("--run", "runs", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="hdcn: also report the lag of a run's decoded yaw behind its integrated input (repeatable).")
+def fidelity(network: str, weights: str | None, teacher: str | None, cells: int | None, sequences: int,
+             length: int | None, seed: int, json_path: Path | None, plot_dir: Path | None,
+             runs: tuple[Path, ...]) -> None:
     """How closely a network replicates its teacher CANN on fresh random sequences."""
     import json
 
     from pipeline.train_cells import fidelity as measure
+    from stages.cann import teacher_params
+    from stages.fidelity import teacher_of
     from stages.learned_cells import load_net
 
-    size = (37, 2) if network == "hdcn" else (111, 6)
-    net, _sha = load_net(network, str(weights or ""), *size)
-    fid = measure(network, net, seed, sequences, length)
-    _print_fidelity(network, fid)
+    net, _sha = load_net(network, str(weights or ""))
+    try:
+        tp = teacher_params(teacher, cells) if teacher else teacher_of(net.weights).with_cells(cells)
+    except ValueError as exc:
+        raise PipelineError(str(exc)) from None
+    keep: list | None = [] if plot_dir is not None else None
+    fid = measure(network, net, seed, sequences, length, tp, keep=keep) if sequences > 0 else {}
+    if fid:
+        _print_fidelity(network, fid)
+    if runs:
+        from pipeline.train_cells import run_lags
+
+        fid["runs"] = run_lags(runs)
+        for name, r in fid["runs"].items():
+            click.echo(f"{name}: {r['backend']} yaw lags its integrated input by {r['lag_frames']:.3f} frames "
+                       f"(cross-correlation; {r['frames']} frames, turned {r['turned_deg']:.0f} deg); "
+                       f"|decoded - input| mean {r['mean_abs_deg']:.3f} deg, max {r['max_abs_deg']:.3f} deg")
     if json_path is not None:
         json_path.write_text(json.dumps(fid, indent=2) + "\n")
+    if plot_dir is not None:
+        from pipeline.fidelity_plots import draw
+
+        for path in draw(network, keep or [], fid, plot_dir):
+            click.echo(f"wrote {path}")
 
 
 @main.command("export-onnx")
@@ -520,8 +559,7 @@ def export_onnx(network: str, output: Path, weights: Path | None, force: bool) -
     from stages.learned_cells import load_net
 
     check_output(output, force)
-    size = (37, 2) if network == "hdcn" else (111, 6)
-    net, _sha = load_net(network, str(weights or ""), *size)
+    net, _sha = load_net(network, str(weights or ""))
     try:
         from pipeline import training
     except ImportError as exc:

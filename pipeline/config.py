@@ -23,12 +23,16 @@ class ConfigError(PipelineError):
 
 
 def params_dict(params: Any) -> dict[str, Any]:
-    return {f.name: _plain(getattr(params, f.name)) for f in dataclasses.fields(params)}
+    return {f.name: _plain(getattr(params, f.name)) for f in dataclasses.fields(params) if f.init}
 
 
 def _plain(value: Any) -> Any:
     if isinstance(value, tuple):
         return [_plain(v) for v in value]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return params_dict(value)  # a nested block (e.g. a backend's own parameters)
+    if isinstance(value, int) and not isinstance(value, bool) and type(value) is not int:
+        return int(value)  # IntFlag and the like: their plain value
     return value
 
 
@@ -43,7 +47,7 @@ def params_hash(params: Any) -> str:
 
 def _field_types(cls: type) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.init}
 
 
 def _coerce(where: str, hint: Any, value: Any) -> Any:
@@ -68,6 +72,14 @@ def _coerce(where: str, hint: Any, value: Any) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         return tuple(_coerce(where, elem, v) for v in value)
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table of parameters, got {value!r}")
+        return build_params(hint, where, value)
+    if isinstance(hint, type) and issubclass(hint, int) and hint not in (int, bool):
+        return hint(_coerce(where, int, value))  # IntFlag fields
     if hint is bool:
         if isinstance(value, bool):
             return value
@@ -106,6 +118,7 @@ def _coerce(where: str, hint: Any, value: Any) -> Any:
 def build_params(cls: type, stage: str, values: dict[str, Any]) -> Any:
     """A ``Params`` instance from defaults plus ``values``; unknown keys and bad values are errors."""
     types = _field_types(cls)
+    values = _nest(cls, values)
     unknown = sorted(set(values) - set(types))
     if unknown:
         raise ConfigError(f"stage {stage} has no parameter {', '.join(unknown)} "
@@ -115,6 +128,24 @@ def build_params(cls: type, stage: str, values: dict[str, Any]) -> Any:
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"stage {stage}: {exc}") from None
+
+
+def _nest(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+    """``{"neuroslam.excit_size": "7"}`` -> ``{"neuroslam": {"excit_size": "7"}}`` for a nested block
+    (``--set hdcn.neuroslam.excit_size=7``), merged with any table given for the same block."""
+    if not any("." in k for k in values):
+        return values
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        head, dot, rest = key.partition(".")
+        if not dot:
+            out[key] = value
+            continue
+        block = out.setdefault(head, {})
+        if not isinstance(block, dict):
+            block = out[head] = params_dict(block) if dataclasses.is_dataclass(block) else {}
+        block[rest] = value
+    return out
 
 
 def params_from_json(cls: type, stage: str, text: str, overrides: dict[str, Any] | None = None) -> Any:

@@ -26,113 +26,108 @@ TRAIN_LENGTH = 500
 
 @dataclasses.dataclass(frozen=True)
 class TrainRecipe:
-    """What ``pipeline train`` does; defaults are the paper's recipe (Section III-A)."""
+    """What ``pipeline train`` does: the authors' stage-wise recipe (authors-code.md section 2) on a fixed
+    data set, with the step count raised where our wall-time budget allows fewer epochs."""
 
     network: str
-    epochs: int = 200
-    """Epochs; each draws ``sequences`` fresh training sequences from the random process."""
-    sequences: int = 12
-    """Training sequences per epoch."""
+    teacher: str = "paper"
+    """Teacher preset name or TOML file (``stages.cann.teacher_params``)."""
+    cells: int = 37
+    """Neurons per ring (the paper: 25, 37, 49)."""
+    sequences: int = 300
+    """Teacher sequences made once (the authors: 500); 80 % train, 20 % validation."""
     length: int = TRAIN_LENGTH
     """Steps per training sequence."""
-    lr: float = 3e-3
-    """Adam learning rate at the start."""
+    epochs_input: int = 20
+    """Stage 1 epochs: the input net to the teacher's stimulus."""
+    epochs: int = 80
+    """Stage 2 epochs: the LSTM to the teacher's activity (the authors: 200)."""
+    epochs_joint: int = 40
+    """Stage 3 epochs (ours): input net and LSTM together to the activity at lr / 10 (0: skip)."""
+    batch_size: int = 4
+    """Sequences per Adam step (the authors: 10; 4 gives 2.5x the steps in the same time)."""
+    lr: float = 1e-2
+    """OneCycle peak learning rate (the authors: 1e-3 over 8,000 steps; 1e-2 converges in our fewer steps)."""
+    layers: int = 2
+    """LSTM layers (the authors' code: 2; the paper's text: 3)."""
     seed: int = 0
     """Seeds numpy (sequences, teacher data) and torch (initial weights, shuffling)."""
     fidelity_sequences: int = 20
     """Fresh test sequences (3,750-5,000 steps) scored after training for the record."""
-    pool: int = 0
-    """0: every epoch draws fresh sequences from the teacher. N > 0: the teacher labels N sequences
-    once and every epoch samples from that pool, each draw with a random permutation of the three
-    axes (the cubic torus is symmetric under them). For the GCN, whose 37^3 teacher costs ~0.6 ms a
-    step, this is what keeps training within its time budget."""
 
 
 def record_path(weights: Path) -> Path:
     return weights.with_suffix(".train.json")
 
 
-def _pooled(make: Callable[[np.random.Generator, int, int], tuple[np.ndarray, np.ndarray]], pool: int,
-            length: int, seed: int, progress: Callable[[int], None] | None = None
-            ) -> Callable[[np.random.Generator, int, int], tuple[np.ndarray, np.ndarray]]:
-    """A batch maker drawing from ``pool`` teacher sequences made once, with random axis permutations."""
-    rng = np.random.default_rng([seed, 15485863])
-    chunks = [make(rng, min(32, pool - start), length) for start in range(0, pool, 32)]
-    px = np.concatenate([c[0] for c in chunks])
-    py = np.concatenate([c[1] for c in chunks])
+def fidelity(network: str, net: Any, seed: int, sequences: int, length: int | None,
+             teacher: Any = None, keep: list | None = None) -> dict[str, Any]:
+    """Fidelity figures of ``net`` against ``teacher`` (TeacherParams; None: the one in the weights)."""
+    from stages.fidelity import evaluate_gcn, evaluate_hdcn, teacher_of
 
-    def draw(r: np.random.Generator, count: int, _length: int) -> tuple[np.ndarray, np.ndarray]:
-        idx = r.integers(0, pool, size=count)
-        x = px[idx].reshape(count, length, 3, -1)
-        y = py[idx].reshape(count, length, 3, 2)
-        perms = [r.permutation(3) for _ in range(count)]
-        x = np.stack([x[i][:, p] for i, p in enumerate(perms)]).reshape(count, length, -1)
-        y = np.stack([y[i][:, p] for i, p in enumerate(perms)]).reshape(count, length, 6)
-        return x, y
-
-    return draw
-
-
-def _make_batch(network: str) -> Callable[[np.random.Generator, int, int], tuple[np.ndarray, np.ndarray]]:
-    from stages import cell_data
-
-    if network == "hdcn":
-        def hdcn(rng: np.random.Generator, count: int, length: int) -> tuple[np.ndarray, np.ndarray]:
-            x, y, _ = cell_data.hdcn_batch(rng, count, length)
-            return x, y
-        return hdcn
-
-    def gcn(rng: np.random.Generator, count: int, length: int) -> tuple[np.ndarray, np.ndarray]:
-        x, y, _ = cell_data.gcn_batch(rng, count, length)
-        return x, y
-    return gcn
-
-
-def fidelity(network: str, net: Any, seed: int, sequences: int, length: int | None) -> dict[str, Any]:
-    from stages.fidelity import evaluate_gcn, evaluate_hdcn
-
+    tp = teacher if teacher is not None else teacher_of(net.weights)
     rng = np.random.default_rng([seed, 7919])  # never the training stream
     if network == "hdcn":
-        return evaluate_hdcn(net, rng, sequences, length).to_dict()
-    return {axis: s.to_dict() for axis, s in evaluate_gcn(net, rng, sequences, length).items()}
+        return evaluate_hdcn(net, rng, sequences, length, teacher=tp, keep=keep)
+    return evaluate_gcn(net, rng, sequences, length, teacher=tp, keep=keep)
+
+
+def sequence_settings() -> dict[str, Any]:
+    """The random sequence generator's settings as recorded (stages.sequences.SequenceSpec)."""
+    from stages.sequences import SequenceSpec
+
+    return dataclasses.asdict(SequenceSpec())
 
 
 def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
                   progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Train, score, and write ``out`` (.npz) and its training record; returns the record."""
-    if recipe.network not in NETWORKS:
-        raise PipelineError(f"unknown network {recipe.network!r} (networks: {', '.join(NETWORKS)})")
-    check_output(out, force)
-    check_output(record_path(out), force)
+    """Make the teacher data, train stage-wise, score, and write ``out`` (.npz) and its training record."""
     import time
 
+    if recipe.network not in NETWORKS:
+        raise PipelineError(f"unknown network {recipe.network!r} (networks: {', '.join(NETWORKS)})")
+    from stages import cell_data
+    from stages.cann import teacher_params
+    from stages.sequences import SequenceSpec, random_batch, random_batch_3d
+
+    try:
+        tp = teacher_params(recipe.teacher, recipe.cells)
+    except ValueError as exc:
+        raise PipelineError(str(exc)) from None
+    check_output(out, force)
+    check_output(record_path(out), force)
     started = time.perf_counter()
     try:
         from pipeline import training
     except ImportError as exc:
         raise PipelineError(f"training needs the train extra: pip install -e '.[train]' ({exc})") from None
-    from stages import cell_data
-    from stages.cellnet import GCN_CONFIG, HDCN_CONFIG, CellNet, save_weights, weights_sha256
+    from stages.cellnet import CellNet, save_weights, weights_sha256
 
-    config = HDCN_CONFIG if recipe.network == "hdcn" else GCN_CONFIG
-    label_scale = cell_data.HDCN_LABEL_SCALE if recipe.network == "hdcn" else cell_data.GCN_LABEL_SCALE
-    fresh = _make_batch(recipe.network)
-    val_rng = np.random.default_rng([recipe.seed, 104729])
-    val_x, val_y = fresh(val_rng, max(3, recipe.sequences // 4), recipe.length)  # the 4:1 split, never pooled
-    make = fresh
-    if recipe.pool:
-        if recipe.network != "gcn":
-            raise PipelineError("--pool is for the gcn (its axes can be permuted)")
-        make = _pooled(fresh, recipe.pool, recipe.length, recipe.seed)
-    result = training.train(
-        config, lambda rng, count: make(rng, count, recipe.length), epochs=recipe.epochs,
-        sequences_per_epoch=recipe.sequences, val_inputs=val_x, val_labels=val_y, seed=recipe.seed,
-        lr=recipe.lr, label_scale=label_scale, progress=progress)
+    rng = np.random.default_rng([recipe.seed, 104729])
+    spec = SequenceSpec()
+    if recipe.network == "hdcn":
+        pos, _ = random_batch(rng, recipe.sequences, recipe.length, spec)
+        arrays = cell_data.stagewise_hdcn(tp, pos)
+        readout, scale = cell_data.readout(tp, 1), cell_data.HDCN_ACTIVITY_SCALE
+    else:
+        pos, _ = random_batch_3d(rng, recipe.sequences, recipe.length, spec)
+        arrays = cell_data.stagewise_gcn(tp, pos)
+        readout, scale = cell_data.readout(tp, 3), cell_data.gcn_activity_scale(tp.num)
+    data_s = time.perf_counter() - started
+    k = max(1, int(round(0.8 * recipe.sequences)))
+    train_set = training.StagewiseData(*(a[:k] for a in arrays))
+    val_set = training.StagewiseData(*(a[k:] if k < len(a) else a[-1:] for a in arrays))
+    meta = {"network": recipe.network, "teacher": json.dumps(tp.to_dict(), sort_keys=True),
+            "sequences": json.dumps(sequence_settings(), sort_keys=True), "activity_scale": repr(scale)}
+    result = training.train_stagewise(
+        train_set, val_set, readout, layers=recipe.layers, epochs_input=recipe.epochs_input,
+        epochs_lstm=recipe.epochs, epochs_joint=recipe.epochs_joint, seed=recipe.seed, lr=recipe.lr,
+        batch_size=recipe.batch_size, label_scale=scale, meta=meta, progress=progress)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
     save_weights(tmp, result.weights)
     os.replace(tmp, out)
-    fid = fidelity(recipe.network, CellNet(result.weights), recipe.seed, recipe.fidelity_sequences, None)
+    fid = fidelity(recipe.network, CellNet(result.weights), recipe.seed, recipe.fidelity_sequences, None, tp)
     from importlib.metadata import version
 
     record = {
@@ -140,10 +135,14 @@ def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
         "weights": out.name,
         "weights_sha256": weights_sha256(out),
         "recipe": dataclasses.asdict(recipe),
-        "architecture": dataclasses.asdict(config),
-        "label_scale": label_scale,
+        "teacher": tp.to_dict(),
+        "sequence_generator": sequence_settings(),
+        "architecture": dataclasses.asdict(result.weights.config),
+        "activity_scale": scale,
+        "label_scale": scale,
         "train_loss": [float(v) for v in result.train_loss],
         "val_loss": [float(v) for v in result.val_loss],
+        "data_s": round(float(data_s), 2),
         "wall_s": round(float(result.wall_s), 2),
         "command_wall_s": round(time.perf_counter() - started, 2),
         "settings": result.settings,
@@ -154,3 +153,23 @@ def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
     }
     record_path(out).write_text(json.dumps(record, indent=2) + "\n")
     return record
+
+
+def run_lags(runs: Any) -> dict[str, dict[str, Any]]:
+    """Per run file: the lag of its /hdcn/state decoded yaw behind the integrated input (stages.fidelity)."""
+    from pipeline import codec
+    from pipeline.recording import Recording
+    from schemas import HdcState
+    from stages.fidelity import run_lag
+
+    out: dict[str, dict[str, Any]] = {}
+    for path in runs:
+        rec = Recording(Path(path))
+        dec = rec.decoder("/hdcn/state")  # a clear error names the file when the channel is missing
+        states = [codec.from_proto(HdcState, dec(m.data)) for m in rec.messages(["/hdcn/state"])]
+        if not states:
+            raise PipelineError(f"{path}: /hdcn/state has no messages")
+        r: dict[str, Any] = run_lag(states)
+        r["backend"] = states[0].backend
+        out[str(path)] = r
+    return out

@@ -372,3 +372,150 @@ def _stamp_onnx(path: Path, weights: CellNetWeights) -> None:
     model.doc_string = ("Single step of a learned cell network: x, h0_l, c0_l (batch, H) -> y, h1_l, c1_l. "
                         "y is the scaled (numerator, denominator) of eq. 7 per ring.")
     onnx.save(model, str(path))
+
+
+# ----------------------------------------------------------------------------------------------------
+# stage-wise training (the authors' recipe; authors-code.md section 2)
+
+
+class StagewiseModule(nn.Module):
+    """The authors' network: input net Linear -> ReLU -> Linear (no biases), then an LSTM without biases
+    whose output is the teacher's activity (U, or the SX|SY|SZ marginals), scaled. The eq. 7 decode is a
+    fixed linear readout of that activity (``readout``), not a trained layer."""
+
+    def __init__(self, inputs: int, width: int, hidden: int, layers: int) -> None:
+        super().__init__()
+        self.in1 = nn.Linear(inputs, width, bias=False)
+        self.in2 = nn.Linear(width, width, bias=False)
+        self.lstm = nn.LSTM(width, hidden, num_layers=layers, bias=False, batch_first=True)
+
+    def stimulus(self, x: torch.Tensor) -> torch.Tensor:
+        return self.in2(torch.relu(self.in1(x)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.lstm(self.stimulus(x))[0]
+
+
+@dataclass(frozen=True)
+class StagewiseData:
+    """Fixed training data of the stage-wise recipe, float32: inputs (count, T, in), stimulus targets
+    (count, T, width), activity targets (count, T, hidden)."""
+
+    inputs: np.ndarray
+    stimulus: np.ndarray
+    activity: np.ndarray
+
+
+def _stage(model: nn.Module, params: list, batches: Callable[[], list[tuple[torch.Tensor, torch.Tensor]]],
+           loss_of: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], epochs: int, lr: float,
+           val: Callable[[], float], progress: Callable[[int], None] | None) -> tuple[list[float], list[float]]:
+    """Adam with OneCycleLR (the authors' schedule) on ``params`` only; returns train and val loss per epoch."""
+    opt = torch.optim.Adam(params, lr=lr)
+    per_epoch = len(batches())
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(1, epochs * per_epoch))
+    tr: list[float] = []
+    va: list[float] = []
+    for _ in range(epochs):
+        total, count = 0.0, 0
+        for x, y in batches():
+            opt.zero_grad(set_to_none=True)
+            loss = loss_of(x, y)
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach())
+            count += 1
+        tr.append(total / max(1, count))
+        with torch.no_grad():
+            va.append(val())
+        if progress is not None:
+            progress(1)
+    return tr, va
+
+
+def export_stagewise(model: StagewiseModule, readout: np.ndarray, label_scale: float = 1.0,
+                     meta: Mapping[str, str] | None = None) -> CellNetWeights:
+    """The runtime's weights of a stage-wise model: the input net's second Linear folded into LSTM layer 0
+    (W_ih W2, exact up to float32 rounding), zero biases, and the output layer [identity; readout], so
+    y = [activity (hidden), eq. 7 terms]. ``meta["activity_size"]`` says where the activity ends."""
+    width, hidden = model.in1.out_features, model.lstm.hidden_size
+    layers = model.lstm.num_layers
+    arrays: dict[str, np.ndarray] = {"fc.0.weight": _np(model.in1.weight), "fc.0.bias": np.zeros(width, np.float32)}
+    w2 = model.in2.weight.detach().double()
+    for layer in range(layers):
+        wih = getattr(model.lstm, f"weight_ih_l{layer}").detach().double()
+        arrays[f"lstm.{layer}.weight_ih"] = _np(wih @ w2 if layer == 0 else wih)
+        arrays[f"lstm.{layer}.weight_hh"] = _np(getattr(model.lstm, f"weight_hh_l{layer}"))
+        arrays[f"lstm.{layer}.bias"] = np.zeros(4 * hidden, np.float32)
+    arrays["out.weight"] = np.concatenate([np.eye(hidden), readout]).astype(np.float32)
+    arrays["out.bias"] = np.zeros(hidden + readout.shape[0], np.float32)
+    config = CellNetConfig(input_size=model.in1.in_features, fc_sizes=(width,), lstm_size=hidden, lstm_layers=layers,
+                           head_sizes=(), head_activation="linear", output_size=hidden + readout.shape[0])
+    info = dict(meta or {})
+    info["activity_size"] = str(hidden)
+    return CellNetWeights(config, arrays, label_scale, info)
+
+
+def train_stagewise(data: StagewiseData, val: StagewiseData, readout: np.ndarray, *, layers: int,
+                    epochs_input: int, epochs_lstm: int, epochs_joint: int, seed: int, lr: float = 1e-3,
+                    batch_size: int = 10, label_scale: float = 1.0, meta: Mapping[str, str] | None = None,
+                    progress: Callable[[int], None] | None = None, threads: int = DEFAULT_THREADS
+                    ) -> TrainResult:
+    """Stage-wise training, each stage with the others frozen: (1) the input net to the stimulus,
+    (2) the LSTM to the activity, then (3, ours) both together to the activity at a tenth of the rate
+    (``epochs_joint``; 0 skips it). MSE, Adam, OneCycleLR, ``batch_size`` sequences a step.
+
+    The export folds the input net's second Linear into LSTM layer 0 (W_ih W2, exact), and the output
+    layer is [identity; readout]: y = [activity (hidden), eq. 7 terms (readout rows)].
+    """
+    n_in, width, hidden = data.inputs.shape[-1], data.stimulus.shape[-1], data.activity.shape[-1]
+    if readout.shape[1] != hidden:
+        raise ValueError(f"readout must be (terms, {hidden}), got {readout.shape}")
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    torch.use_deterministic_algorithms(True)
+    try:
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        model = StagewiseModule(n_in, width, hidden, layers)
+        tx, ts, ta = (torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+                      for a in (data.inputs, data.stimulus, data.activity))
+        vx, vs, va = (torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+                      for a in (val.inputs, val.stimulus, val.activity))
+        mse = nn.MSELoss()
+
+        def batches_of(target: torch.Tensor) -> Callable[[], list[tuple[torch.Tensor, torch.Tensor]]]:
+            def make() -> list[tuple[torch.Tensor, torch.Tensor]]:
+                order = torch.randperm(tx.shape[0], generator=gen)
+                return [(tx[order[i:i + batch_size]], target[order[i:i + batch_size]])
+                        for i in range(0, tx.shape[0], batch_size)]
+            return make
+
+        t0 = time.perf_counter()
+        in_params = list(model.in1.parameters()) + list(model.in2.parameters())
+        # Stage 1 on single samples (the input net has no memory): all steps of a sequence batch at once.
+        l1 = _stage(model, in_params, batches_of(ts), lambda x, y: mse(model.stimulus(x), y), epochs_input, lr,
+                    lambda: float(mse(model.stimulus(vx), vs)), progress)
+        for p in in_params:
+            p.requires_grad_(False)
+        l2 = _stage(model, list(model.lstm.parameters()), batches_of(ta), lambda x, y: mse(model(x), y),
+                    epochs_lstm, lr, lambda: float(mse(model(vx), va)), progress)
+        l3: tuple[list[float], list[float]] = ([], [])
+        if epochs_joint:
+            for p in in_params:
+                p.requires_grad_(True)
+            l3 = _stage(model, list(model.parameters()), batches_of(ta), lambda x, y: mse(model(x), y),
+                        epochs_joint, lr * 0.1, lambda: float(mse(model(vx), va)), progress)
+        wall = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(prev_threads)
+        torch.use_deterministic_algorithms(False)
+    info = {"trainer": "pipeline.training.stagewise", "seed": str(seed), "torch": torch.__version__,
+            "final_val_loss": f"{(l3[1] or l2[1] or [float('nan')])[-1]:.6g}"}
+    info.update(dict(meta or {}))
+    weights = export_stagewise(model, readout, label_scale, info)
+    settings: dict[str, float | int | str] = {
+        "recipe": "stagewise", "epochs_input": epochs_input, "epochs_lstm": epochs_lstm,
+        "epochs_joint": epochs_joint, "batch_size": batch_size, "lr": lr, "schedule": "onecycle",
+        "optimizer": "adam", "loss": "mse", "threads": int(threads), "lstm_layers": layers}
+    return TrainResult(weights, l1[0] + l2[0] + l3[0], l1[1] + l2[1] + l3[1], wall, seed, int(threads), settings)

@@ -13,8 +13,9 @@ class HdcState:
     Angles are ring positions in radians in (-pi, pi]; ``*_cells`` are the same positions in
     NeuroSLAM's cell units (``cells_per_ring`` cells per turn, in [0, cells_per_ring)). ``*_num``
     and ``*_den`` are eq. 7's sine and cosine sums, as the backend produced them. The activity
-    arrays (the 37 cells of a ring) are filled only every ``activity_every`` frames and only by
-    backends that have neurons.
+    arrays (the num cells of a ring: the learned network's activity, or the teacher's U) are filled only
+    every ``activity_every`` frames and only by backends that have neurons; the ``teacher_*`` fields
+    only by ann with ``compare_teacher``.
     """
 
     PROTO_NAME: ClassVar[str] = "pipeline.HdcState"
@@ -37,6 +38,14 @@ class HdcState:
     """NeuroSLAM backend: the 36x36 yaw-height activity sheet, yaw-major (index yaw*36 + height)."""
     sheet_shape: tuple[int, ...] = ()
     """Shape of ``sheet`` ((36, 36) when recorded)."""
+    teacher_yaw_rad: float = 0.0
+    """ann with ``compare_teacher``: the yaw the network's teacher CANN decodes on the same input."""
+    teacher_height_rad: float = 0.0
+    """ann with ``compare_teacher``: the teacher's decoded height."""
+    teacher_yaw_activity: tuple[float, ...] = ()
+    """ann with ``compare_teacher``: the teacher's U on the yaw ring (beside ``yaw_activity``)."""
+    teacher_height_activity: tuple[float, ...] = ()
+    """ann with ``compare_teacher``: the teacher's U on the height ring."""
 
 
 @dataclass(frozen=True)
@@ -45,7 +54,8 @@ class GcState:
 
     ``x/y/z_cells`` are decoded positions in cells in [0, cells_per_ring); ``input_*_cells`` are the
     dead-reckoned positions fed in, wrapped the same way; ``*_num``/``*_den`` are the per-axis sine
-    and cosine sums. ``activity`` holds the three per-axis marginals (x then y then z) when recorded.
+    and cosine sums. ``activity`` holds the three per-axis marginals (x then y then z) when recorded: the
+    teacher's (cann) or the learned network's (ann, in the teacher's units).
     """
 
     PROTO_NAME: ClassVar[str] = "pipeline.GcState"
@@ -72,3 +82,11 @@ class GcState:
     """NeuroSLAM backend: the activity of each cell in ``active_index``."""
     cube_shape: tuple[int, ...] = ()
     """Shape of the cube the indices refer to ((36, 36, 36) when recorded)."""
+    teacher_x_cells: float = 0.0
+    """ann with ``compare_teacher``: the position the network's teacher CANN decodes, x axis, cells."""
+    teacher_y_cells: float = 0.0
+    """ann with ``compare_teacher``: the teacher's decoded y, cells."""
+    teacher_z_cells: float = 0.0
+    """ann with ``compare_teacher``: the teacher's decoded z, cells."""
+    teacher_activity: tuple[float, ...] = ()
+    """ann with ``compare_teacher``: the teacher's SX | SY | SZ marginals (beside ``activity``)."""

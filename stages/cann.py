@@ -35,12 +35,16 @@ processes instead.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import ctypes
+import math
 import re
+from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["CANN1D", "CANN3D", "limit_blas_threads", "ring_encode", "wrap_angle"]
+__all__ = ["CANN1D", "CANN3D", "TEACHERS", "TeacherParams", "limit_blas_threads", "ring_encode", "teacher_params",
+           "wrap_angle"]
 
 TWO_PI = 2.0 * np.pi
 
@@ -95,7 +99,16 @@ def limit_blas_threads(n: int | None = 1):
 
 
 def wrap_angle(theta):
-    """Wrap angles (radians, any real, any shape) to [-pi, pi). Returns float64 (a scalar for a scalar)."""
+    """Wrap angles (radians, any real, any shape) to [-pi, pi). Returns float64 (a float for a scalar).
+
+    The project's one angle wrap (the cell stages, sequences, odometry and fidelity use it)."""
+    if isinstance(theta, (float, int)):
+        # scalar fast path (a cell stage wraps a few angles a frame): the same value as the array path
+        w = math.fmod(float(theta) + math.pi, TWO_PI)
+        if w < 0.0:
+            w += TWO_PI
+        w -= math.pi
+        return w - TWO_PI if w >= math.pi else w
     t = np.asarray(theta, dtype=np.float64)
     w = np.remainder(t + np.pi, TWO_PI) - np.pi
     # remainder(-tiny, 2 pi) rounds to 2 pi, which would give +pi: fold it back.
@@ -135,7 +148,8 @@ def ring_encode(theta, num: int = 37) -> np.ndarray:
 class _Grid:
     """Shared parameters, grid and wrapped distance of the 1D and 3D networks."""
 
-    def __init__(self, num, tau, k, a, A, J0, z_min, z_max, dt, dtype, endpoint, blas_threads):
+    def __init__(self, num, tau, k, a, A, J0, z_min, z_max, dt, dtype, endpoint, blas_threads,
+                 rho_norm=False, rho_rec=False, decode_drop_last=False):
         if int(num) != num or num < 2:
             raise ValueError(f"num must be an integer >= 2, got {num}")
         if not z_max > z_min:
@@ -157,11 +171,22 @@ class _Grid:
         self.blas_threads = blas_threads
         # The grid is kept in float64 whatever dtype is (the decode uses it); the network arrays are cast.
         self.x = np.linspace(self.z_min, self.z_max, self.num, endpoint=self.endpoint)
-        # BrainPy defines these but never uses them in the dynamics.
+        # BrainPy's example defines these but never uses them in the dynamics; the authors' teacher (the
+        # ``paper`` preset) uses rho in the normalisation (r = u^2 / (1 + k rho sum u^2)) and, in 1D, in
+        # the recurrence (Irec = rho J r): the paper's eq. 4 and 6 taken literally.
         self.rho = self.num / self.z_range
         self.dx = self.z_range / self.num
-        self._sin_x = np.sin(self.x)
-        self._cos_x = np.cos(self.x)
+        self.rho_norm = bool(rho_norm)
+        self.rho_rec = bool(rho_rec)
+        self.k_eff = self.k * (self.rho if self.rho_norm else 1.0)
+        # Decode weights: the authors decode over linspace(-pi, pi, N) without its last (duplicate) neuron.
+        self.decode_drop_last = bool(decode_drop_last)
+        w = np.ones(self.num)
+        if self.decode_drop_last:
+            w[-1] = 0.0
+        self.decode_weights = w
+        self._sin_x = np.sin(self.x) * w
+        self._cos_x = np.cos(self.x) * w
 
     def dist(self, d):
         """BrainPy's wrapped distance: remainder(d, z_range), minus z_range where it exceeds z_range / 2."""
@@ -214,10 +239,14 @@ class CANN1D(_Grid):
 
     def __init__(self, num: int, tau: float = 1.0, k: float = 8.1, a: float = 0.5, A: float = 10.0,
                  J0: float = 4.0, z_min: float = -np.pi, z_max: float = np.pi, dt: float = 0.1,
-                 dtype=np.float64, endpoint: bool = True, blas_threads: int | None = 1):
-        super().__init__(num, tau, k, a, A, J0, z_min, z_max, dt, dtype, endpoint, blas_threads)
-        # BrainPy make_conn: J0 * exp(-0.5 * square(d / a)) / (sqrt(2 pi) * a), in float64 then cast.
-        self.conn_mat = (self.J0 * self._kernel() / (np.sqrt(2.0 * np.pi) * self.a)).astype(self.dtype)
+                 dtype=np.float64, endpoint: bool = True, blas_threads: int | None = 1,
+                 rho_norm: bool = False, rho_rec: bool = False, decode_drop_last: bool = False):
+        super().__init__(num, tau, k, a, A, J0, z_min, z_max, dt, dtype, endpoint, blas_threads,
+                         rho_norm, rho_rec, decode_drop_last)
+        # BrainPy make_conn: J0 * exp(-0.5 * square(d / a)) / (sqrt(2 pi) * a), in float64 then cast; the
+        # authors' 1D recurrence multiplies J r by rho, folded into the matrix here (rounding-level change).
+        c = self.J0 / (np.sqrt(2.0 * np.pi) * self.a) * (self.rho if self.rho_rec else 1.0)
+        self.conn_mat = (c * self._kernel()).astype(self.dtype)
         self._conn_T64 = np.ascontiguousarray(self.conn_mat.T, dtype=np.float64)
 
     # -- input ---------------------------------------------------------------------------------------
@@ -252,8 +281,8 @@ class CANN1D(_Grid):
         B = u.shape[0]
         np.square(u, out=r)                                  # r1 = square(u)
         np.sum(r, axis=-1, keepdims=True, out=s)
-        s *= dt(self.k)
-        s += dt(1.0)                                         # r2 = 1.0 + k * sum(r1)
+        s *= dt(self.k_eff)
+        s += dt(1.0)                                         # r2 = 1.0 + k (rho) * sum(r1)
         r /= s                                               # r = r1 / r2
         if self.dtype != np.float64:
             ws["r64"][:B] = r
@@ -376,9 +405,11 @@ class CANN3D(_Grid):
 
     def __init__(self, num: int = 37, tau: float = 1.0, k: float = 8.1, a: float = 0.5, A: float = 10.0,
                  J0: float = 4.0, z_min: float = -np.pi, z_max: float = np.pi, dt: float = 0.1,
-                 dtype=np.float64, endpoint: bool = True, blas_threads: int | None = 1):
-        super().__init__(num, tau, k, a, A, J0, z_min, z_max, dt, dtype, endpoint, blas_threads)
-        self.c = self.J0 / (np.sqrt(2.0 * np.pi) * self.a)
+                 dtype=np.float64, endpoint: bool = True, blas_threads: int | None = 1,
+                 rho_norm: bool = False, rho_rec: bool = False, decode_drop_last: bool = False):
+        super().__init__(num, tau, k, a, A, J0, z_min, z_max, dt, dtype, endpoint, blas_threads,
+                         rho_norm, rho_rec, decode_drop_last)
+        self.c = self.J0 / (np.sqrt(2.0 * np.pi) * self.a) * (self.rho if self.rho_rec else 1.0)
         self.kernel = self._kernel().astype(self.dtype)   # K, the per-axis factor of J / c
         self._ones_n = np.ones((1, self.num), self.dtype)
         self._ones_nn = np.ones(self.num * self.num, self.dtype)
@@ -447,7 +478,7 @@ class CANN3D(_Grid):
         B = u.shape[0]
         np.square(u, out=r)                                         # r1
         np.sum(r.reshape(B, -1), axis=1, out=s)
-        s *= dtype.type(self.k)
+        s *= dtype.type(self.k_eff)
         s += dtype.type(1.0)                                        # r2
         scale = (self.c / s.astype(np.float64)).astype(dtype)       # c / r2
         r *= scale[:, None, None, None]                             # c * r
@@ -571,3 +602,118 @@ class CANN3D(_Grid):
         s, c = self._decode_pair(marginals)
         th = np.arctan2(s, c)
         return np.where(th == -np.pi, np.pi, th)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Named teachers
+
+
+@dataclasses.dataclass(frozen=True)
+class TeacherParams:
+    """A CANN teacher's full parameter set (the 1D ring and the 3D torus share it).
+
+    Presets (``TEACHERS``): ``paper``, the model the paper's authors trained on (their
+    ``src/cann_in_math.py`` / ``cann3d_in_math.py``: tau 0.1, J0 0.4, rho in the normalisation and the 1D
+    recurrence, decode without the duplicate neuron; authors-code.md section 1), and ``brainpy-example``,
+    BrainPy's classic CANN1D example (tau 1, J0 4, no rho), the teacher of the earlier weights. A TOML file
+    with any of these fields (a ``[teacher]`` table or top level) gives any other teacher; unnamed fields
+    take the ``paper`` values.
+    """
+
+    name: str = "paper"
+    """Label recorded with the weights (a preset's name, or the TOML file's stem)."""
+    num: int = 37
+    """Neurons per ring, including BrainPy's doubled +-pi neuron (``cells``; the paper uses 25, 37, 49)."""
+    tau: float = 0.1
+    """Synaptic time constant, in the time unit of dt."""
+    k: float = 8.1
+    """Global inhibition strength."""
+    a: float = 0.5
+    """Connection half-width, radians."""
+    A: float = 10.0
+    """Input amplitude."""
+    J0: float = 0.4
+    """Connection strength."""
+    dt: float = 0.1
+    """Euler step (BrainPy's default); one step per input sample."""
+    rho_norm: bool = True
+    """Multiply the inhibition sum by rho = num / 2 pi: r = u^2 / (1 + k rho sum u^2) (eq. 4)."""
+    rho_rec: bool = True
+    """1D: multiply the recurrent input by rho: Irec = rho J r (eq. 6)."""
+    rho_rec_3d: bool = False
+    """3D: the same for the torus (the authors' 3D model leaves rho out of its recurrence)."""
+    endpoint: bool = True
+    """True: BrainPy's grid linspace(-pi, pi, num) with the +-pi neuron doubled; False: the even ring."""
+    decode_drop_last: bool = True
+    """Eq. 7 decode without the last (duplicate) neuron, as the authors decode; False counts it twice."""
+
+    def __post_init__(self) -> None:
+        if int(self.num) != self.num or self.num < 9:
+            raise ValueError(f"teacher {self.name}: num (cells) must be an integer >= 9, got {self.num}")
+        for field_name in ("tau", "a", "A", "dt"):
+            if not getattr(self, field_name) > 0:
+                raise ValueError(f"teacher {self.name}: {field_name} must be positive, got {getattr(self, field_name)}")
+        if self.k < 0 or self.J0 < 0:
+            raise ValueError(f"teacher {self.name}: k and J0 must be >= 0")
+        if self.dt > self.tau:
+            raise ValueError(f"teacher {self.name}: dt ({self.dt}) above tau ({self.tau}) makes Euler overshoot")
+
+    def to_dict(self) -> dict:
+        """The parameters as a JSON-able dict (recorded with weights, training records and runs)."""
+        return dataclasses.asdict(self)
+
+    def with_cells(self, num: int | None) -> TeacherParams:
+        return self if not num else dataclasses.replace(self, num=int(num))
+
+    def ring(self, dtype=np.float64) -> CANN1D:
+        """The 1D teacher (HDCN labels)."""
+        return CANN1D(num=self.num, tau=self.tau, k=self.k, a=self.a, A=self.A, J0=self.J0, dt=self.dt,
+                      dtype=dtype, endpoint=self.endpoint, rho_norm=self.rho_norm, rho_rec=self.rho_rec,
+                      decode_drop_last=self.decode_drop_last)
+
+    def torus(self, dtype=np.float32) -> CANN3D:
+        """The 3D teacher (GCN labels)."""
+        return CANN3D(num=self.num, tau=self.tau, k=self.k, a=self.a, A=self.A, J0=self.J0, dt=self.dt,
+                      dtype=dtype, endpoint=self.endpoint, rho_norm=self.rho_norm, rho_rec=self.rho_rec_3d,
+                      decode_drop_last=self.decode_drop_last)
+
+
+TEACHERS: dict[str, TeacherParams] = {
+    "paper": TeacherParams(),
+    "brainpy-example": TeacherParams(name="brainpy-example", tau=1.0, J0=4.0, rho_norm=False, rho_rec=False,
+                                     decode_drop_last=False),
+}
+"""The named teachers; ``paper`` is the default everywhere."""
+
+
+def teacher_params(spec: str | Mapping | None = None, cells: int | None = None) -> TeacherParams:
+    """A preset name, a TOML file path, or a dict of fields (as recorded) -> TeacherParams, with ``cells``
+    overriding num. ValueError names the unknown preset, the file, or the bad field."""
+    if spec is None or spec == "":
+        base = TEACHERS["paper"]
+    elif isinstance(spec, Mapping):
+        raw = dict(spec)
+        bad = sorted(set(raw) - {f.name for f in dataclasses.fields(TeacherParams)})
+        if bad:
+            raise ValueError(f"teacher: unknown field {bad[0]}")
+        base = TeacherParams(**raw)
+    elif spec in TEACHERS:
+        base = TEACHERS[spec]
+    elif str(spec).endswith(".toml"):
+        import tomllib
+        from pathlib import Path
+
+        path = Path(spec)
+        try:
+            raw = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ValueError(f"teacher file {path}: {' '.join(str(exc).split())}") from None
+        raw = raw.get("teacher", raw)
+        raw.setdefault("name", path.stem)
+        try:
+            base = teacher_params(raw)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"teacher file {path}: {exc}") from None
+    else:
+        raise ValueError(f"unknown teacher {spec!r} (named: {', '.join(TEACHERS)}, or a .toml file)")
+    return base.with_cells(cells)

@@ -1,10 +1,12 @@
-"""The ``gcn`` stage: 3-D grid cells, learned (GCN), the 37^3 CANN teacher, or NeuroSLAM's 36^3 attractor.
+"""The ``gcn`` stage: 3-D grid cells, learned (GCN), the num^3 CANN teacher, or NeuroSLAM's 36^3 attractor,
+behind one backend interface (``GcBackend``).
 
 Learned and teacher backends: each axis of the torus is a ring whose input is the dead-reckoned position in
 cells (NeuroSLAM's ``trans_v`` is cells per frame): x += v cos(heading), y += v sin(heading), z += height
 change, with the heading decoded by the head-direction cells when they run (else the VO's integrated yaw).
 The position is mapped to ring angles, one turn per ``cells_per_ring`` cells, encoded per axis (eq. 9) and
-decoded per axis from the network's six outputs (eq. 12 then eq. 7).
+decoded per axis (eq. 12 then eq. 7): the stage-wise network outputs the teacher's SX | SY | SZ
+marginals, and eq. 7 decodes them (earlier end-to-end weights output the six sums only).
 
 ``neuroslam`` backend: NeuroSLAM's 36^3 attractor (``stages.neuroslam_cells.GridCells3D``, MATLAB-faithful;
 reference/neuroslam.md section d) driven as its main loop drives it (section f): trans_v cells along the
@@ -21,7 +23,7 @@ state (``stages.learned_cells``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -29,8 +31,8 @@ import numpy as np
 from pipeline.stage import FrameInputs, Port, StageError
 from schemas import GcState, HdcState, VoOdometry, VtMatch
 from stages import learned_cells as lc
-from stages.cann import CANN3D, limit_blas_threads, ring_encode
-from stages.cell_data import NUM
+from stages.cann import TeacherParams, limit_blas_threads, ring_encode, wrap_angle
+from stages.cell_data import gcn_activity_scale
 from stages.neuroslam_cells import CELL_RAD, GC_START, GridCells3D
 
 STATE_TOPIC = "/gcn/state"
@@ -40,11 +42,16 @@ HEADINGS = ("auto", "hdcn", "vo")
 @dataclass(frozen=True)
 class GcnParams(lc.TemplateCueParams):
     backend: str = "ann"
-    """``ann``: the learned GCN; ``cann``: the 37^3 CANN teacher run online (separable, ~1 ms/frame);
-    ``neuroslam``: NeuroSLAM's 36^3 grid-cell attractor (reference/neuroslam.md section d)."""
+    """``ann``: the learned GCN; ``cann``: the num^3 CANN teacher (the ``cann`` block) run online
+    (separable, ~1 ms/frame at 37); ``neuroslam``: NeuroSLAM's 36^3 attractor (the ``neuroslam`` block)."""
 
     weights: str = ""
-    """GCN weights file (.npz); empty: the weights shipped with the package (ann backend only)."""
+    """ann: GCN weights file (.npz) or a shipped variant's name (``brainpy-example``, ``paper-25``,
+    ``paper-49``); empty: the shipped default (``paper`` teacher, 37 cells)."""
+
+    compare_teacher: bool = False
+    """ann: also run the network's own teacher on the same input and record its decoded position and
+    marginals (``teacher_*`` fields). Off: a 37^3 teacher costs ~1 ms a frame."""
 
     heading: str = "auto"
     """Heading for dead reckoning: ``hdcn`` (decoded head direction, required), ``vo`` (the VO's
@@ -60,23 +67,22 @@ class GcnParams(lc.TemplateCueParams):
     cells_per_ring: float = 36.0
     """Cells in one turn of each axis ring (NeuroSLAM: 36; must be 36 for neuroslam)."""
 
-    activity_every: int = 0
-    """Record the cells every this many frames; 0: never. cann: the three per-axis marginals; neuroslam:
-    the active cells of the cube (``active_index``/``active_value``). ann has no neurons to record."""
+    activity_every: int = -1
+    """Record the cells every this many frames; 0: never; -1: every frame for ann and cann, never for
+    neuroslam. ann: the network's SX | SY | SZ activity (teacher units); cann: the teacher's marginals;
+    neuroslam: the active cells of the cube (``active_index``/``active_value``)."""
+
+    cann: lc.TeacherBlock = field(default_factory=lc.TeacherBlock)
+    """cann backend: which teacher, how many cells."""
+
+    neuroslam: GridCells3D = field(default_factory=GridCells3D)
+    """neuroslam backend: the attractor's parameters (stages.neuroslam_cells.GridCells3D)."""
 
     def __post_init__(self) -> None:
-        lc.check_params(self.backend, self.cells_per_ring, self.activity_every, self.vt_gain, self.vt_sigma_cells)
+        lc.check_params(self.backend, self.cells_per_ring, self.activity_every, self.vt_gain, self.vt_sigma_cells,
+                        self.vt_rule)
         if self.heading not in HEADINGS:
             raise ValueError(f"heading must be one of {', '.join(HEADINGS)}, got {self.heading!r}")
-
-
-@dataclass(frozen=True)
-class GcnContext:
-    params: GcnParams
-    net: Any = None
-    teacher: CANN3D | None = None
-    cube: GridCells3D | None = None
-    model_sha256: str = ""
 
 
 @dataclass(frozen=True)
@@ -103,74 +109,60 @@ def _heading(p: GcnParams, hd: HdcState | None, vo_yaw: float) -> float:
     return hd.yaw_rad % (2 * math.pi)
 
 
-class GcnStage:
-    name: ClassVar[str] = "gcn"
-    VERSION: ClassVar[int] = 2
-    Params: ClassVar[type] = GcnParams
-    inputs: ClassVar[tuple[Port, ...]] = (Port("/vo/odometry", VoOdometry),
-                                          Port("/hdcn/state", HdcState, optional=True),
-                                          Port("/vt/match", VtMatch, optional=True))
-    outputs: ClassVar[tuple[Port, ...]] = (Port(STATE_TOPIC, GcState),)
+class GcBackend:
+    """One backend of the gcn stage: its initial state and one frame."""
 
-    def setup(self, params: GcnParams) -> GcnContext:
-        if params.backend == "ann":
-            net, sha = lc.load_net("gcn", params.weights, 3 * NUM, 6)
-            return GcnContext(params, net=net, model_sha256=sha)
-        if params.backend == "neuroslam":
-            return GcnContext(params, cube=GridCells3D())
-        return GcnContext(params, teacher=CANN3D(num=NUM))
+    name: ClassVar[str] = ""
 
-    def provenance(self, ctx: GcnContext) -> dict[str, str]:
-        return lc.provenance("gcn", ctx.params.backend, ctx.params.weights, ctx.model_sha256 if ctx.net else "")
+    def init(self) -> GcnState:
+        raise NotImplementedError
 
-    def init(self, ctx: GcnContext) -> GcnState:
-        if ctx.net is not None:
-            return GcnState(cells=ctx.net.init_state(1))
-        if ctx.cube is not None:
-            return GcnState(float(GC_START), float(GC_START), float(GC_START), cells=ctx.cube.init_state())
-        assert ctx.teacher is not None
-        return GcnState(cells=ctx.teacher.init_state())
+    def step(self, p: GcnParams, state: GcnState, inputs: FrameInputs, odo: VoOdometry, hd: HdcState | None,
+             match: VtMatch | None) -> tuple[GcnState, GcState]:
+        """``match`` is given only on frames where it injects into the grid-cell group."""
+        raise NotImplementedError
 
-    def step(self, ctx: GcnContext, state: GcnState, inputs: FrameInputs) -> tuple[GcnState, dict[str, object]]:
-        p = ctx.params
-        odo: VoOdometry = inputs["/vo/odometry"]
-        hd: HdcState | None = inputs.get("/hdcn/state")
-        if p.heading == "hdcn" and hd is None:
-            raise StageError(f"stage gcn: gcn.heading=hdcn but there is no /hdcn/state at frame {inputs.frame}")
-        match: VtMatch | None = inputs.get("/vt/match")
-        injects = lc.vt_injects(match, p.vt_inject, "gc")
+    def provenance(self) -> dict[str, str]:
+        return {"backend": self.name}
+
+
+class _AbsoluteTorus(GcBackend):
+    """ann and cann: dead-reckon in cells, pull toward a template, wrap onto the rings, decode per axis."""
+
+    def init(self) -> GcnState:
+        return GcnState(cells=self._init_cells())
+
+    def _init_cells(self) -> Any:
+        raise NotImplementedError
+
+    def _cells(self, cells: Any, pos: np.ndarray, record: bool
+               ) -> tuple[Any, np.ndarray, np.ndarray | None, dict[str, Any]]:
+        """-> (new cells, terms (3, 2), marginals (3, n) or None, extra fields (cells_per_ring not applied))."""
+        raise NotImplementedError
+
+    def step(self, p: GcnParams, state: GcnState, inputs: FrameInputs, odo: VoOdometry, hd: HdcState | None,
+             match: VtMatch | None) -> tuple[GcnState, GcState]:
         vo_yaw = state.vo_yaw + odo.yaw_rot_v_rad
         v = p.trans_gain * odo.trans_v
-        if ctx.cube is not None:
-            return self._step_neuroslam(ctx, state, inputs, odo, match if injects else None,
-                                        _heading(p, hd, vo_yaw), v, vo_yaw)
         heading = hd.yaw_rad if (hd is not None and p.heading != "vo") else vo_yaw
         x = state.x + v * math.cos(heading)
         y = state.y + v * math.sin(heading)
         z = state.z + p.height_gain * odo.height_v
-        if injects and state.decoded:
-            assert match is not None
+        if match is not None and state.decoded:
             # The template correction of the learned backends (stages.learned_cells), in NeuroSLAM cells.
             scale = p.cells_per_ring / lc.NEUROSLAM_CELLS
-            x, y, z = (pos + scale * lc.vt_pull(stored / scale, dec / scale, p.vt_gain, p.vt_sigma_cells)
-                       for pos, stored, dec in zip((x, y, z), (match.gc_x_cells, match.gc_y_cells,
-                                                              match.gc_z_cells), state.decoded))
+            shift = lc.vt_shift(tuple(v / scale for v in (match.gc_x_cells, match.gc_y_cells, match.gc_z_cells)),
+                                tuple(d / scale for d in state.decoded), p)
+            x, y, z = (pos + scale * d for pos, d in zip((x, y, z), shift))
         turn = 2 * math.pi / p.cells_per_ring
-        pos = np.array([lc.wrap(x * turn), lc.wrap(y * turn), lc.wrap(z * turn)])
-        activity = None
-        if ctx.net is not None:
-            enc = ring_encode(pos, NUM).reshape(1, 3 * NUM).astype(np.float32)
-            cells, out = ctx.net.step(state.cells, enc)
-            terms = np.asarray(out, dtype=np.float64).reshape(3, 2)
-        else:
-            assert ctx.teacher is not None
-            cells = ctx.teacher.step(state.cells, pos)
-            marg = ctx.teacher.marginals_of(cells)
-            terms = ctx.teacher.decode_terms(marg)
-            if lc.activity_due(inputs.frame, p.activity_every):
-                activity = marg
+        pos = np.array([wrap_angle(x * turn), wrap_angle(y * turn), wrap_angle(z * turn)])
+        record = lc.activity_due(inputs.frame, lc.activity_period(p.backend, p.activity_every))
+        cells, terms, activity, extra = self._cells(state.cells, pos, record)
         ang = np.arctan2(terms[:, 0], terms[:, 1])
         c = [lc.to_cells(float(a), p.cells_per_ring) for a in ang]
+        if "teacher_ang" in extra:
+            t_ang = extra.pop("teacher_ang")
+            extra.update({f"teacher_{k}_cells": lc.to_cells(float(a), p.cells_per_ring) for k, a in zip("xyz", t_ang)})
         msg = GcState(
             frame=inputs.frame, timestamp=inputs.timestamp, backend=p.backend,
             x_cells=c[0], y_cells=c[1], z_cells=c[2],
@@ -180,16 +172,92 @@ class GcnStage:
             heading_rad=heading,
             x_num=float(terms[0, 0]), x_den=float(terms[0, 1]), y_num=float(terms[1, 0]),
             y_den=float(terms[1, 1]), z_num=float(terms[2, 0]), z_den=float(terms[2, 1]),
-            activity=lc.as_tuple(activity) if activity is not None else ())
-        return GcnState(x, y, z, vo_yaw, cells, tuple(c)), {STATE_TOPIC: msg}
+            activity=lc.as_tuple(activity) if activity is not None else (), **extra)
+        return GcnState(x, y, z, vo_yaw, cells, tuple(c)), msg
 
-    @staticmethod
-    def _step_neuroslam(ctx: GcnContext, state: GcnState, inputs: FrameInputs, odo: VoOdometry,
-                        match: VtMatch | None, heading: float, v: float, vo_yaw: float
-                        ) -> tuple[GcnState, dict[str, object]]:
-        """Section d steps 1-7 on the 36^3 cube."""
-        p = ctx.params
-        assert ctx.cube is not None
+
+class TeacherGc(_AbsoluteTorus):
+    name = "cann"
+
+    def __init__(self, tp: TeacherParams) -> None:
+        self.tp = tp
+        self.teacher = tp.torus(np.float64)
+
+    def _init_cells(self) -> Any:
+        return self.teacher.init_state()
+
+    def advance(self, u: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One teacher step: (new U, marginals (3, n), terms (3, 2))."""
+        u = self.teacher.step(u, pos)
+        marg = self.teacher.marginals_of(u)
+        return u, marg, self.teacher.decode_terms(marg)
+
+    def _cells(self, cells: Any, pos: np.ndarray, record: bool
+               ) -> tuple[Any, np.ndarray, np.ndarray | None, dict[str, Any]]:
+        u, marg, terms = self.advance(cells, pos)
+        return u, terms, (marg if record else None), {}
+
+    def provenance(self) -> dict[str, str]:
+        return {"backend": self.name, **lc.teacher_provenance(self.tp)}
+
+
+class LearnedGc(_AbsoluteTorus):
+    name = "ann"
+
+    def __init__(self, p: GcnParams) -> None:
+        from stages.fidelity import teacher_of
+
+        self.net, self.sha = lc.load_net("gcn", p.weights)
+        self.num = lc.cells_of(self.net, "gcn")
+        self.activity = int(self.net.weights.meta.get("activity_size", 0))
+        self.scale = gcn_activity_scale(self.num)
+        self.weights = p.weights
+        self.tp = teacher_of(self.net.weights)
+        self.compare = TeacherGc(self.tp) if p.compare_teacher else None
+
+    def _init_cells(self) -> Any:
+        net0 = self.net.init_state(1)
+        return (net0, self.compare.teacher.init_state()) if self.compare else net0
+
+    def _cells(self, cells: Any, pos: np.ndarray, record: bool
+               ) -> tuple[Any, np.ndarray, np.ndarray | None, dict[str, Any]]:
+        net_state, u = cells if self.compare else (cells, None)
+        enc = ring_encode(pos, self.num).reshape(1, 3 * self.num).astype(np.float32)
+        net_state, out = self.net.step(net_state, enc)
+        out = np.asarray(out, dtype=np.float64)[0]
+        terms = out[self.activity:].reshape(3, 2)
+        activity = out[:self.activity] / self.scale if (record and self.activity) else None
+        if self.compare is None:
+            return net_state, terms, activity, {}
+        u, marg, t_terms = self.compare.advance(u, pos)
+        extra: dict[str, Any] = {"teacher_ang": np.arctan2(t_terms[:, 0], t_terms[:, 1])}
+        if record:
+            extra["teacher_activity"] = lc.as_tuple(marg)
+        return (net_state, u), terms, activity, extra
+
+    def provenance(self) -> dict[str, str]:
+        out = lc.provenance("gcn", self.name, self.weights, self.sha)
+        out.update(lc.teacher_provenance(self.tp))
+        out["sequences"] = self.net.weights.meta.get("sequences", "")
+        return out
+
+
+class NeuroslamGc(GcBackend):
+    """Section d steps 1-7 on the 36^3 cube."""
+
+    name = "neuroslam"
+
+    def __init__(self, cube: GridCells3D) -> None:
+        self.cube = cube
+
+    def init(self) -> GcnState:
+        return GcnState(float(GC_START), float(GC_START), float(GC_START), cells=self.cube.init_state())
+
+    def step(self, p: GcnParams, state: GcnState, inputs: FrameInputs, odo: VoOdometry, hd: HdcState | None,
+             match: VtMatch | None) -> tuple[GcnState, GcState]:
+        vo_yaw = state.vo_yaw + odo.yaw_rot_v_rad
+        v = p.trans_gain * odo.trans_v
+        heading = _heading(p, hd, vo_yaw)
         height_v = p.height_gain * odo.height_v
         inject = None
         if match is not None:
@@ -197,10 +265,10 @@ class GcnStage:
         try:
             # Small matrices (a few cells per axis, 36 at most): a second BLAS thread only costs (stages/cann.py).
             with limit_blas_threads(1):
-                cube = ctx.cube.step(state.cells, v, heading, height_v, inject)
+                cube = self.cube.step(state.cells, v, heading, height_v, inject)
         except ValueError as exc:
             raise StageError(f"stage gcn: frame {inputs.frame}: {exc}") from None
-        cells, sums = ctx.cube.decode(cube)
+        cells, sums = self.cube.decode(cube)
         c = [lc.fold_cells(float(a), lc.NEUROSLAM_CELLS) for a in cells]
         # Dead reckoning in the attractor's own convention, for comparison with the decoded packet.
         x = state.x + v * math.sin(heading)
@@ -209,7 +277,7 @@ class GcnStage:
         n = lc.NEUROSLAM_CELLS
         active_index: tuple[int, ...] = ()
         active_value: tuple[float, ...] = ()
-        record = lc.activity_due(inputs.frame, p.activity_every)
+        record = lc.activity_due(inputs.frame, lc.activity_period(p.backend, p.activity_every))
         if record:
             flat = np.flatnonzero(cube > 0)  # C order: x * 1296 + y * 36 + z
             active_index = tuple(int(i) for i in flat)
@@ -223,4 +291,48 @@ class GcnStage:
             y_den=float(sums[1, 1]), z_num=float(sums[2, 0]), z_den=float(sums[2, 1]),
             active_index=active_index, active_value=active_value,
             cube_shape=cube.shape if record else ())
-        return GcnState(x, y, z, vo_yaw, cube, tuple(c)), {STATE_TOPIC: msg}
+        return GcnState(x, y, z, vo_yaw, cube, tuple(c)), msg
+
+
+def make_backend(p: GcnParams) -> GcBackend:
+    """The backend ``p.backend`` names, built from its own parameters."""
+    if p.backend == "ann":
+        return LearnedGc(p)
+    if p.backend == "neuroslam":
+        return NeuroslamGc(p.neuroslam)
+    return TeacherGc(lc.teacher_from(p.cann))
+
+
+@dataclass(frozen=True)
+class GcnContext:
+    params: GcnParams
+    backend: GcBackend
+
+
+class GcnStage:
+    name: ClassVar[str] = "gcn"
+    VERSION: ClassVar[int] = 3
+    Params: ClassVar[type] = GcnParams
+    inputs: ClassVar[tuple[Port, ...]] = (Port("/vo/odometry", VoOdometry),
+                                          Port("/hdcn/state", HdcState, optional=True),
+                                          Port("/vt/match", VtMatch, optional=True))
+    outputs: ClassVar[tuple[Port, ...]] = (Port(STATE_TOPIC, GcState),)
+
+    def setup(self, params: GcnParams) -> GcnContext:
+        return GcnContext(params, make_backend(params))
+
+    def provenance(self, ctx: GcnContext) -> dict[str, str]:
+        return ctx.backend.provenance()
+
+    def init(self, ctx: GcnContext) -> GcnState:
+        return ctx.backend.init()
+
+    def step(self, ctx: GcnContext, state: GcnState, inputs: FrameInputs) -> tuple[GcnState, dict[str, object]]:
+        p = ctx.params
+        hd: HdcState | None = inputs.get("/hdcn/state")
+        if p.heading == "hdcn" and hd is None:
+            raise StageError(f"stage gcn: gcn.heading=hdcn but there is no /hdcn/state at frame {inputs.frame}")
+        match: VtMatch | None = inputs.get("/vt/match")
+        injects = lc.vt_injects(match, p.vt_inject, "gc")
+        new, msg = ctx.backend.step(p, state, inputs, inputs["/vo/odometry"], hd, match if injects else None)
+        return new, {STATE_TOPIC: msg}

@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.cann import wrap_angle
+
 __all__ = [
     "KINDS", "RAMP", "CONSTANT", "PAUSE", "JUMP", "TRAIN_LENGTH", "TEST_MIN_LENGTH", "TEST_MAX_LENGTH",
     "SequenceSpec", "SequenceSample", "random_sequence", "random_batch", "random_batch_3d", "scoring_mask",
@@ -61,9 +63,8 @@ TWO_PI = 2.0 * np.pi
 
 
 def wrap(theta):
-    """Wrap radians to [-pi, pi) (arrays or scalars)."""
-    w = np.remainder(np.asarray(theta, dtype=np.float64) + np.pi, TWO_PI) - np.pi
-    return np.where(w >= np.pi, w - TWO_PI, w)
+    """Wrap radians to [-pi, pi) (arrays or scalars): ``stages.cann.wrap_angle``."""
+    return wrap_angle(theta)
 
 
 @dataclass(frozen=True)

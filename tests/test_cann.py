@@ -8,10 +8,21 @@ there it is only checked loosely at the faster speeds.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from stages.cann import CANN1D, CANN3D, _openblas_handles, limit_blas_threads, ring_encode, wrap_angle
+from stages.cann import (
+    CANN1D,
+    CANN3D,
+    TEACHERS,
+    _openblas_handles,
+    limit_blas_threads,
+    ring_encode,
+    teacher_params,
+    wrap_angle,
+)
 
 DEG = np.pi / 180
 
@@ -361,3 +372,93 @@ def test_cann3d_marginal_decode_matches_three_rings():
     assert 0.05 < err.mean() < 0.4
     assert err.max() < 1.5
     assert np.abs(c3.decode_terms(M)).max() > 1000      # the 3D labels are large: normalise before training
+
+
+# --- the paper's teacher (authors-code.md section 1) ---------------------------------------------------
+
+_TRACES = Path(__file__).with_name("reference") / "brainpy_paper_traces.npz"
+
+
+def test_paper_teacher_one_euler_step_with_dt_tau_is_irec_plus_input():
+    """dt = tau: u + dt (-u + Irec + I) / tau = Irec + I, whatever u was (the state is rebuilt each step)."""
+    t = teacher_params("paper").ring()
+    assert t.tau == t.dt == 0.1 and t.J0 == 0.4 and t.rho == 37 / (2 * np.pi)
+    rng = np.random.default_rng(3)
+    u = rng.uniform(0, 5, (4, 37))
+    inp = t.stimulus(rng.uniform(-np.pi, np.pi, 4))
+    r = u ** 2 / (1 + 8.1 * t.rho * (u ** 2).sum(-1, keepdims=True))
+    kernel = 0.4 / (np.sqrt(2 * np.pi) * 0.5) * np.exp(-0.5 * (t.dist(t.x[:, None] - t.x[None, :]) / 0.5) ** 2)
+    irec = t.rho * r @ kernel.T
+    np.testing.assert_allclose(t.step(u, inp), irec + inp, rtol=1e-12, atol=1e-12)
+
+
+def test_paper_teacher_static_bump_and_recurrent_share():
+    """A held input: the bump settles at once on u* = I + rho J r(u*), peak at the input, and the recurrent
+    term is about 0.3 % of the peak (k rho sum u^2 is far above critical, so r ~ u^2 / (k rho sum u^2))."""
+    t = teacher_params("paper").ring()
+    pos = np.full(30, 0.9)
+    U = t.run(pos)
+    inp = t.stimulus(0.9)
+    np.testing.assert_allclose(U[-1], U[-2], rtol=1e-12)  # a fixed point after a handful of steps
+    share = (U[-1].max() - inp.max()) / U[-1].max()
+    assert 0.002 < share < 0.004, share
+    # the closed form of the share: rho J u^2 / (k rho sum u^2) at u ~ I, over the peak (conn_mat holds rho J)
+    approx = (t.conn_mat @ inp ** 2).max() / (8.1 * t.rho * (inp ** 2).sum()) / U[-1].max()
+    assert share == pytest.approx(approx, rel=0.02)
+    assert abs(np.degrees(t.decode(U[-1]) - 0.9)) < 0.01  # no static bias with the duplicate neuron dropped
+    # the 3D torus shares the parameters but leaves rho out of its recurrence: a far smaller share
+    # (measured 2.4e-4 of the marginals' peak)
+    t3 = teacher_params("paper").torus(np.float64)
+    m = t3.run(np.full((5, 3), 0.9))
+    i3 = t3.marginals_of(t3.stimulus(np.full(3, 0.9)))
+    assert 1e-5 < (m[-1].max() - i3.max()) / m[-1].max() < 1e-3
+
+
+def test_paper_teacher_has_no_tracking_lag():
+    """Ramps of 1.2-2.4 degrees a step (the authors' data): the decoded bump trails the input by under
+    0.01 steps (the BrainPy example trails by about 10)."""
+    for deg in (1.2, 2.4):
+        v = np.radians(deg)
+        pos = np.remainder(v * np.arange(400) + np.pi, 2 * np.pi) - np.pi
+        for name, most in (("paper", 0.01), ("brainpy-example", None)):
+            t = teacher_params(name).ring()
+            err = np.degrees(np.abs(np.remainder(t.decode(t.run(pos))[100:] - pos[100:] + np.pi, 2 * np.pi) - np.pi))
+            lag_steps = err.mean() / deg
+            if most is not None:
+                assert lag_steps < most, (name, deg, lag_steps)
+            else:
+                assert 8 < lag_steps < 11, (name, deg, lag_steps)
+
+
+@pytest.mark.skipif(not _TRACES.is_file(), reason="tests/reference/brainpy_paper_traces.npz is absent")
+def test_paper_teacher_matches_brainpy_traces():
+    """U after every step against BrainPy 2.8.2 running the authors' model (make_brainpy_paper_traces.py):
+    relative to the peak, within 1e-4 (measured: 5e-7, float32 and float64 alike)."""
+    ref = np.load(_TRACES, allow_pickle=False)
+    assert str(ref["brainpy_version"]).startswith("2.")
+    for num in (25, 37):
+        for name in ("hold", "ramp", "jumps"):
+            want = ref[f"U_{num}_{name}"]
+            for dtype in (np.float32, np.float64):
+                got = teacher_params("paper", num).ring(dtype=dtype).run(ref[f"pos_{name}"])
+                assert np.abs(got - want).max() <= 1e-4 * np.abs(want).max(), (num, name, dtype)
+
+
+def test_teachers_by_name_file_and_fields(tmp_path: Path):
+    assert set(TEACHERS) == {"paper", "brainpy-example"}
+    old = teacher_params("brainpy-example")
+    assert (old.tau, old.J0, old.rho_norm, old.rho_rec) == (1.0, 4.0, False, False)
+    assert teacher_params("brainpy-example").ring().conn_mat.max() == pytest.approx(4.0 / (np.sqrt(2 * np.pi) * 0.5))
+    f = tmp_path / "slow.toml"
+    f.write_text("[teacher]\ntau = 1.0\nJ0 = 4.0\nnum = 25\n")
+    tp = teacher_params(str(f))
+    assert (tp.name, tp.tau, tp.J0, tp.num, tp.rho_norm) == ("slow", 1.0, 4.0, 25, True)
+    assert teacher_params(str(f), cells=49).num == 49
+    assert teacher_params(tp.to_dict()) == tp  # the recorded dict gives the teacher back
+    f.write_text("tau = 1.0\nbogus = 2\n")
+    with pytest.raises(ValueError, match="slow.toml: teacher: unknown field bogus"):
+        teacher_params(str(f))
+    with pytest.raises(ValueError, match="unknown teacher 'nope'"):
+        teacher_params("nope")
+    with pytest.raises(ValueError, match="num .cells. must be an integer >= 9"):
+        teacher_params("paper", cells=5)

@@ -118,3 +118,51 @@ def test_onnx_step_matches_numpy(tmp_path: Path) -> None:
             for layer in range(HDCN_CONFIG.lstm_layers):
                 np.testing.assert_allclose(out[1 + 2 * layer], state.h[layer].T, rtol=0, atol=1e-5)
                 np.testing.assert_allclose(out[2 + 2 * layer], state.c[layer].T, rtol=0, atol=1e-5)
+
+
+# --- stage-wise training (the authors' recipe) -------------------------------------------------------
+
+
+def _stagewise_data(count: int, seed: int):
+    from stages import cell_data
+    from stages.cann import teacher_params
+    from stages.sequences import random_batch
+
+    tp = teacher_params("paper", 13)
+    pos, _ = random_batch(np.random.default_rng(seed), count, 60)
+    return tp, training.StagewiseData(*cell_data.stagewise_hdcn(tp, pos))
+
+
+def test_stagewise_export_is_the_torch_model_and_decodes_its_activity() -> None:
+    """The numpy runtime of the exported weights (W2 folded into the LSTM, [identity; readout] out) equals
+    the torch model's LSTM output, and its last two outputs are eq. 7 over that activity."""
+    from stages import cell_data
+
+    tp, data = _stagewise_data(6, 1)
+    readout = cell_data.readout(tp, 1)
+    result = training.train_stagewise(data, data, readout, layers=2, epochs_input=3, epochs_lstm=3, epochs_joint=2,
+                                      seed=2, label_scale=cell_data.HDCN_ACTIVITY_SCALE)
+    w = result.weights
+    assert w.meta["activity_size"] == "13" and w.config.output_size == 15 and w.config.fc_sizes == (13,)
+    assert len(result.val_loss) == 8 and result.val_loss[-1] < result.val_loss[3]  # the LSTM stages learn
+    y, _ = CellNet(w).run(data.inputs)
+    act, terms = cell_data.split_outputs(np.asarray(y, np.float64), 13)
+    np.testing.assert_allclose(terms, act @ readout.T, rtol=1e-5, atol=1e-6)
+    again = training.train_stagewise(data, data, readout, layers=2, epochs_input=3, epochs_lstm=3, epochs_joint=2,
+                                     seed=2, label_scale=cell_data.HDCN_ACTIVITY_SCALE)
+    for name, arr in w.arrays.items():
+        np.testing.assert_array_equal(arr, again.weights.arrays[name])
+
+
+def test_stagewise_fold_of_the_input_net_is_exact() -> None:
+    """W_ih (W2 relu(W1 x)) == (W_ih W2) relu(W1 x): the runtime's activity equals the torch model's."""
+    from stages import cell_data
+
+    tp, data = _stagewise_data(3, 4)
+    torch.manual_seed(3)
+    model = training.StagewiseModule(13, 13, 13, 2)
+    w = training.export_stagewise(model, cell_data.readout(tp, 1))
+    y, _ = CellNet(w).run(data.inputs)
+    with torch.no_grad():
+        ref = model(torch.from_numpy(data.inputs)).numpy()
+    np.testing.assert_allclose(np.asarray(y)[..., :13], ref, atol=2e-6)

@@ -60,6 +60,7 @@ from pipeline.errors import PipelineError
 from pipeline.rotations import quat_to_matrix
 from pipeline.sources.timestamps import parse_seconds
 from schemas import Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
+from stages.cann import wrap_angle as _wrap
 
 ODOMETRY_FORMATS = ("tum", "kitti", "csv")
 AXES = ("robot", "camera", "zup-camera")
@@ -264,10 +265,6 @@ def read_odometry(path: Path, fmt: str, axes: str | None = None) -> PlanarTrack:
     if fmt == "tum":
         return read_tum(path, axes)
     return read_kitti(path, axes)
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 class OdometryConverter:

@@ -134,6 +134,24 @@ def _rings(activity: np.ndarray, centers: np.ndarray) -> np.ndarray:
     return xy.reshape(-1, n, 2)
 
 
+def _activity_rings(entity: str, view: str, msgs: Sequence[Any], get: Any, k: int, centers: np.ndarray,
+                    colors: list[Color]) -> list[Paint]:
+    """The k activity rings of the messages where ``get(msg)`` (a flat sequence, k rings of n cells) is
+    recorded with the length of the first such message; [] when none is."""
+    rows = _rows_where(np.array([len(get(m)) > 0 and len(get(m)) % k == 0 for m in msgs]))
+    if not rows.size:
+        return []
+    n = len(get(msgs[rows[0]]))
+    rows = rows[[len(get(msgs[i])) == n for i in rows]]
+    act = np.array([get(msgs[i]) for i in rows], dtype=np.float64).reshape(rows.size, k, n // k)
+    return [Paint(entity, view, rr.LineStrips2D.columns(strips=_rings(act, centers)).partition(np.full(rows.size, k)),
+                  rows, lambda: rr.LineStrips2D.from_fields(colors=colors, radii=[0.02]))]
+
+
+TEACHER_OFFSET = np.array([0.0, -RING_SPACING])
+"""Where the teacher's rings sit relative to the network's (``compare_teacher``): one row below."""
+
+
 def _ring_base(centers: np.ndarray, labels: Sequence[str]) -> Any:
     theta = np.linspace(-math.pi, math.pi, 73)
     circle = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
@@ -262,15 +280,20 @@ class HdcPainter(Painter):
         out.append(Paint(f"{t}/heading", "hdc_ring", _heading_arrows(angles, self.CENTERS),
                          static=lambda: rr.Arrows2D.from_fields(colors=[color])))
         out.append(Paint(f"{t}/ring_base", "hdc_ring", static=lambda: _ring_base(self.CENTERS, ["yaw", "height"])))
-        rows = _rows_where(np.array([len(m.yaw_activity) > 0 and len(m.yaw_activity) == len(m.height_activity)
-                                     for m in msgs]))
-        if rows.size:
-            n = len(msgs[rows[0]].yaw_activity)
-            rows = rows[[len(msgs[i].yaw_activity) == n for i in rows]]
-            act = np.array([(msgs[i].yaw_activity, msgs[i].height_activity) for i in rows], dtype=np.float64)
-            out.append(Paint(f"{t}/rings", "hdc_ring", rr.LineStrips2D.columns(strips=_rings(act, self.CENTERS))
-                             .partition(np.full(rows.size, 2)), rows,
-                             lambda: rr.LineStrips2D.from_fields(colors=list(RING_COLORS[:2]), radii=[0.02])))
+        def both(m: HdcState) -> tuple[float, ...]:
+            return tuple(m.yaw_activity) + tuple(m.height_activity) if len(m.yaw_activity) == len(m.height_activity) else ()
+
+        def teacher(m: HdcState) -> tuple[float, ...]:
+            return tuple(m.teacher_yaw_activity) + tuple(m.teacher_height_activity)
+
+        out.extend(_activity_rings(f"{t}/rings", "hdc_ring", msgs, both, 2, self.CENTERS, list(RING_COLORS[:2])))
+        # ann with compare_teacher: the teacher's bumps beside the network's, a row below
+        teacher_rings = _activity_rings(f"{t}/teacher_rings", "hdc_ring", msgs, teacher, 2,
+                                        self.CENTERS + TEACHER_OFFSET, [GREY, GREY])
+        if teacher_rings:
+            out.append(Paint(f"{t}/teacher_base", "hdc_ring", static=lambda: _ring_base(
+                self.CENTERS + TEACHER_OFFSET, ["teacher yaw", "teacher height"])))
+        out.extend(teacher_rings)
         out.extend(_sheet(t, msgs))
         return out
 
@@ -310,14 +333,14 @@ class GcPainter(Painter):
         out.append(Paint(f"{t}/heading", "gc_rings", _heading_arrows(angles, self.CENTERS),
                          static=lambda: rr.Arrows2D.from_fields(colors=[self.style.color(TOPIC_COLORS["/gcn/state"])])))
         out.append(Paint(f"{t}/ring_base", "gc_rings", static=lambda: _ring_base(self.CENTERS, ["x", "y", "z"])))
-        rows = _rows_where(np.array([len(m.activity) > 0 and len(m.activity) % 3 == 0 for m in msgs]))
-        if rows.size:
-            n = len(msgs[rows[0]].activity)
-            rows = rows[[len(msgs[i].activity) == n for i in rows]]
-            act = np.array([msgs[i].activity for i in rows], dtype=np.float64).reshape(rows.size, 3, n // 3)
-            out.append(Paint(f"{t}/rings", "gc_rings", rr.LineStrips2D.columns(strips=_rings(act, self.CENTERS))
-                             .partition(np.full(rows.size, 3)), rows,
-                             lambda: rr.LineStrips2D.from_fields(colors=list(RING_COLORS), radii=[0.02])))
+        out.extend(_activity_rings(f"{t}/rings", "gc_rings", msgs, lambda m: m.activity, 3, self.CENTERS,
+                                   list(RING_COLORS)))
+        teacher_rings = _activity_rings(f"{t}/teacher_rings", "gc_rings", msgs, lambda m: m.teacher_activity, 3,
+                                        self.CENTERS + TEACHER_OFFSET, [GREY, GREY, GREY])
+        if teacher_rings:
+            out.append(Paint(f"{t}/teacher_base", "gc_rings", static=lambda: _ring_base(
+                self.CENTERS + TEACHER_OFFSET, ["teacher x", "teacher y", "teacher z"])))
+        out.extend(teacher_rings)
         out.extend(_cube(t, msgs))
         return out
 
