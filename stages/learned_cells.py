@@ -218,4 +218,5 @@ def activity_due(frame: int, every: int) -> bool:
 
 
 def as_tuple(values: np.ndarray) -> tuple[float, ...]:
-    return tuple(float(v) for v in np.asarray(values, dtype=np.float64).ravel())
+    """An array as a flat tuple of Python floats (``tolist`` converts in C: ~20x a per-element float())."""
+    return tuple(np.asarray(values, dtype=np.float64).ravel().tolist())

@@ -64,6 +64,25 @@ def test_learned_cells_replicate_the_teacher_on_kitti_odometry(cells_runs: dict[
         _bounds(angle_error_deg(a, b), f"gcn {axis}")
 
 
+def test_decoded_yaw_has_no_lag_behind_the_integrated_input(cells_runs: dict[str, Path], tmp_path: Path) -> None:
+    """The paper teacher and the network trained on it: the decoded yaw's lag behind the integrated VO yaw,
+    by cross-correlation of the per-frame increments, is at most 0.1 frame on kitti07_f160 (the earlier
+    brainpy-example teacher lagged about 10 frames)."""
+    import json
+
+    out = tmp_path / "lag.json"
+    code, stdout, err = _cli("fidelity", "hdcn", "--sequences", "0", "--run", str(cells_runs["ann"]),
+                             "--run", str(cells_runs["cann"]), "--json", str(out))
+    assert code == 0, err
+    runs = json.loads(out.read_text())["runs"]
+    for path, r in runs.items():
+        assert r["turned_deg"] > 60 and abs(r["lag_frames"]) <= 0.1, (path, r)
+        assert r["mean_abs_deg"] < 1.0, (path, r)
+    assert "lags its integrated input by" in stdout
+    ann = _states(cells_runs["ann"], "/hdcn/state", HdcState)
+    assert len(ann[0].yaw_activity) == 37 and max(ann[5].yaw_activity) > 5  # the learned bump, in U units
+
+
 def test_cells_provenance_names_backend_and_model(cells_runs: dict[str, Path]) -> None:
     md = Recording(cells_runs["ann"]).metadata
     assert md["pipeline.stage.hdcn"]["backend"] == "ann"
@@ -245,7 +264,7 @@ def test_learned_hdcn_is_pulled_toward_the_templates_state(backend: str) -> None
     from stages.hdcn import HdcnParams, HdcnStage
 
     stage = HdcnStage()
-    ctx = stage.setup(HdcnParams(backend=backend))
+    ctx = stage.setup(HdcnParams(backend=backend, vt_rule="gaussian"))
 
     def settle() -> tuple[object, HdcState]:
         st, out = stage.init(ctx), None
@@ -281,7 +300,7 @@ def test_learned_gcn_is_pulled_toward_the_templates_state() -> None:
     from stages.gcn import GcnParams, GcnStage
 
     stage = GcnStage()
-    ctx = stage.setup(GcnParams(backend="ann"))
+    ctx = stage.setup(GcnParams(backend="ann", vt_rule="gaussian"))
     st = stage.init(ctx)
     for i in range(20):
         st, out = stage.step(ctx, st, _frame(i))
@@ -296,6 +315,33 @@ def test_learned_gcn_is_pulled_toward_the_templates_state() -> None:
     assert np.all(gaps[-1] < 0.2 * gaps[0]) and gaps[-1].max() < 0.3
 
 
+@pytest.mark.parametrize("backend", ["ann", "cann"])
+def test_learned_hdcn_follows_the_authors_closure_rule(backend: str) -> None:
+    """The default rule (authors-code.md section 3): x = stored - decoded in NeuroSLAM cells over (yaw,
+    height); the input shifts by m / (1 + m) x with m = 0.2 exp(-|x|^2 / 9.1), nothing beyond 9 cells."""
+    from stages import learned_cells as lc
+    from stages.hdcn import HdcnParams, HdcnStage
+
+    stage = HdcnStage()
+    p = HdcnParams(backend=backend)
+    assert p.vt_rule == "authors"
+    ctx = stage.setup(p)
+    st, out = stage.init(ctx), None
+    for i in range(20):
+        st, out = stage.step(ctx, st, _frame(i, yaw_v=0.01))
+    here = out["/hdcn/state"]
+    for dy, dh in ((1.0, 0.0), (2.0, 1.0), (5.0, 0.0), (6.0, 7.0)):
+        m = _match(hdc_yaw_cells=(here.yaw_cells + dy) % 36, hdc_height_cells=(here.height_cells + dh) % 36)
+        moved, _ = stage.step(ctx, st, _frame(20, yaw_v=0.01, match=m))
+        plain, _ = stage.step(ctx, st, _frame(20, yaw_v=0.01))
+        r2 = dy * dy + dh * dh
+        k = 0.0 if r2 > 81 else 0.2 * np.exp(-r2 / 9.1) / (1 + 0.2 * np.exp(-r2 / 9.1))
+        assert moved.yaw_in - plain.yaw_in == pytest.approx(k * dy * 2 * np.pi / 36, abs=1e-9)
+        assert moved.height_in - plain.height_in == pytest.approx(k * dh * 2 * np.pi / 36, abs=1e-9)
+    assert lc.vt_shift((1.0,), (0.0,), p)[0] == pytest.approx(0.1520, abs=1e-3)  # 0.15 cells at 1 cell
+    assert lc.vt_shift((5.0,), (0.0,), p)[0] == pytest.approx(0.0633, abs=1e-3)  # 0.06 at 5
+
+
 def test_neuroslam_parameters_are_checked() -> None:
     from pipeline import config
     from stages.gcn import GcnStage
@@ -307,6 +353,35 @@ def test_neuroslam_parameters_are_checked() -> None:
         config.build_params(GcnStage.Params, "gcn", {"vt_gain": "1.5"})
     with pytest.raises(config.ConfigError, match="vt_sigma_cells must be positive"):
         config.build_params(GcnStage.Params, "gcn", {"vt_sigma_cells": "0"})
+    with pytest.raises(config.ConfigError, match="vt_rule must be one of authors, gaussian"):
+        config.build_params(GcnStage.Params, "gcn", {"vt_rule": "other"})
+
+
+def test_backend_blocks_are_nested_recorded_and_overridable() -> None:
+    """Each backend's own parameters sit in a nested block: --set hdcn.neuroslam.excit_sigma=2 reaches the
+    attractor, the canonical JSON records the block, and a recorded JSON builds the same parameters."""
+    from pipeline import config
+    from stages.gcn import GcnStage
+    from stages.hdcn import HdcnStage
+    from stages.neuroslam_cells import YawHeightHdc
+
+    p = config.build_params(HdcnStage.Params, "hdcn", {"backend": "neuroslam", "neuroslam.excit_sigma": "2.0",
+                                                       "neuroslam.packet": "4"})
+    assert p.neuroslam == YawHeightHdc(excit_sigma=2.0, packet=4)
+    recorded = config.canonical_json(p)
+    assert '"neuroslam":{"excit_sigma":2.0,' in recorded and '"cann":{"cells":37,"teacher":"paper"}' in recorded
+    assert config.params_from_json(HdcnStage.Params, "hdcn", recorded) == p
+    stage = HdcnStage()
+    ctx = stage.setup(p)
+    st, _ = stage.step(ctx, stage.init(ctx), _frame(0, yaw_v=0.05))
+    np.testing.assert_array_equal(st.cells, YawHeightHdc(excit_sigma=2.0, packet=4).step(
+        YawHeightHdc().init_state(), 0.05, 0.0))
+    g = config.build_params(GcnStage.Params, "gcn", {"backend": "cann", "cann.teacher": "brainpy-example",
+                                                     "cann.cells": "25"})
+    prov = GcnStage().provenance(GcnStage().setup(g))
+    assert prov["teacher"] == "brainpy-example" and prov["cells"] == "25" and '"J0": 4.0' in prov["teacher_params"]
+    with pytest.raises(config.ConfigError, match="stage hdcn.neuroslam has no parameter bogus"):
+        config.build_params(HdcnStage.Params, "hdcn", {"neuroslam.bogus": "1"})
 
 
 def test_weights_are_attached_and_replay_uses_them_when_the_file_changed(kitti_run: Path, tmp_path: Path) -> None:
@@ -376,3 +451,29 @@ def test_learned_pull_reads_the_stored_state_in_the_stages_own_cell_units() -> N
                                                           hdc_height_cells=here.height_cells)))
     st3, _ = stage.step(ctx, st, _frame(20))
     assert abs(st2.yaw_in - st3.yaw_in) < 1e-9 and abs(st2.height_in - st3.height_in) < 1e-9
+
+
+def test_compare_teacher_records_and_paints_both_bumps() -> None:
+    """ann with compare_teacher: the teacher runs on the same input; both activities are recorded, agree
+    (correlation >= 0.99, decoded yaw within a degree) and are painted side by side in the ring view."""
+    pytest.importorskip("rerun")
+    from pipeline.viz.painters import HdcPainter, Style
+    from stages.hdcn import HdcnParams, HdcnStage
+
+    stage = HdcnStage()
+    ctx = stage.setup(HdcnParams(compare_teacher=True))
+    st, msgs = stage.init(ctx), []
+    for i in range(60):
+        st, out = stage.step(ctx, st, _frame(i, yaw_v=0.03))
+        msgs.append(out["/hdcn/state"])
+    a = np.array([m.yaw_activity for m in msgs])
+    t = np.array([m.teacher_yaw_activity for m in msgs])
+    assert a.shape == t.shape == (60, 37)
+    assert np.corrcoef(a.ravel(), t.ravel())[0, 1] >= 0.99
+    assert angle_error_deg([m.yaw_rad for m in msgs], [m.teacher_yaw_rad for m in msgs]).max() < 1.0
+    paints = HdcPainter("/hdcn/state", Style()).paint(np.arange(60), np.arange(60) * 1000, msgs)
+    entities = {p.entity for p in paints}
+    assert {"/hdcn/state/rings", "/hdcn/state/teacher_rings"} <= entities
+    ctx = stage.setup(HdcnParams())
+    st, out = stage.step(ctx, stage.init(ctx), _frame(0))
+    assert out["/hdcn/state"].teacher_yaw_activity == () and len(out["/hdcn/state"].yaw_activity) == 37
