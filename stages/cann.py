@@ -126,7 +126,22 @@ def ring_encode(theta, num: int = 37) -> np.ndarray:
     """
     if num < 2:
         raise ValueError(f"ring_encode: num must be >= 2, got {num}")
-    w = np.asarray(wrap_angle(theta), dtype=np.float64)
+    t = np.asarray(theta, dtype=np.float64)
+    if t.size <= 8:
+        # A cell stage's frame (2-3 angles): scalar arithmetic, the same values as the array path below,
+        # at a tenth of its cost (the array path's ~15 numpy calls dominated a learned cell's frame).
+        out = np.zeros(t.shape + (num,), dtype=np.float64)
+        flat = out.reshape(-1, num)
+        for row, value in enumerate(t.ravel().tolist()):
+            c = (wrap_angle(value) + np.pi) / TWO_PI * (num - 1)
+            lo = math.floor(c)
+            frac = c - lo
+            if lo >= num - 1:
+                lo, frac = num - 2, 1.0
+            flat[row, lo] = 1.0 - frac
+            flat[row, lo + 1] = frac
+        return out
+    w = np.asarray(wrap_angle(t), dtype=np.float64)
     c = (w + np.pi) / TWO_PI * (num - 1)
     i0 = np.floor(c)
     frac = c - i0

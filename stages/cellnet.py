@@ -1,9 +1,13 @@
 """The learned cells' numpy runtime: HDCN and GCN (Section III-A/B) without torch.
 
 Architecture (one :class:`CellNetConfig`): input -> FC layers with ReLU -> a stacked LSTM -> the
-"TimeDistributed" head layers -> a linear output layer. HDCN is 37 -> 37, 37 -> LSTM 37 x 3 -> 12 -> 2;
-GCN is 111 -> 111, 111 -> LSTM 111 x 3 -> 37 -> 6. Torch trains (``pipeline.training``); this module
-only infers, and never imports torch.
+"TimeDistributed" head layers -> a linear output layer. The shipped stage-wise networks (the authors'
+layout, ``pipeline.training.export_stagewise``) are n -> n (ReLU; the input net's second, linear layer
+folded into LSTM layer 0) -> LSTM n x 2 -> [identity; eq. 7 readout], so the output is [the teacher's
+activity, its decode terms] (``meta["activity_size"]`` = n): HDCN n = 37 per ring, GCN 3 x 37 = 111.
+The earlier end-to-end ones are 37 -> 37, 37 -> LSTM 37 x 3 -> 12 -> 2 and 111 -> 111, 111 -> LSTM
+111 x 3 -> 37 -> 6. Torch trains (``pipeline.training``); this module only infers, and never imports
+torch.
 
 Weights file (``.npz``, read with ``allow_pickle=False``): the arrays below in torch's layout
 (``weight`` is (out, in); LSTM gate rows in torch's order i, f, g, o; the LSTM's two biases summed),

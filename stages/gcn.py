@@ -60,9 +60,12 @@ class GcnParams(lc.TemplateCueParams):
     trans_gain: float = 1.0
     """Cells per unit of VO translation (NeuroSLAM: trans_v is already in cells)."""
 
-    height_gain: float = 1.0
-    """Learned/teacher: cells per unit of VO height change. neuroslam: scales height_v, which NeuroSLAM
-    reads as radians of 10-degree cells (one unit = 36 / (2 pi) cells)."""
+    height_gain: float = 36.0 / (2.0 * math.pi)
+    """Learned/teacher: cells per unit of VO height change; the default 36 / (2 pi) reads height_v as
+    NeuroSLAM does, radians of 10-degree cells (one unit = 5.73 cells). (The earlier default, 1, moved
+    the z ring 5.7 times less than NeuroSLAM's: on the carpark's two decks the cells then failed to tell
+    the decks apart and, without vt, the map closed false loops: RMSE 12.97 m against 5.67 m.)
+    neuroslam: scales height_v before its own conversion."""
 
     cells_per_ring: float = 36.0
     """Cells in one turn of each axis ring (NeuroSLAM: 36; must be 36 for neuroslam)."""

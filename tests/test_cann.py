@@ -462,3 +462,14 @@ def test_teachers_by_name_file_and_fields(tmp_path: Path):
         teacher_params("nope")
     with pytest.raises(ValueError, match="num .cells. must be an integer >= 9"):
         teacher_params("paper", cells=5)
+
+
+def test_ring_encode_small_inputs_equal_the_array_path():
+    """The scalar fast path (<= 8 angles, a stage's frame) gives the array path's values bit for bit,
+    edges included (+-pi, a hair below pi, -0.0, multiples of 2 pi)."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(0, 10, 3000), [np.pi, -np.pi, np.nextafter(np.pi, 0), 3 * np.pi, -1e-17, 0.0]])
+    big = ring_encode(np.concatenate([x, x]), 37)[:len(x)]  # > 8 angles: the array path
+    small = np.concatenate([ring_encode(x[i:i + 3], 37) for i in range(0, len(x), 3)])
+    np.testing.assert_array_equal(big, small)
+    assert ring_encode(0.25, 25).shape == (25,) and ring_encode(np.zeros((2, 3)), 9).shape == (2, 3, 9)

@@ -222,7 +222,7 @@ def test_view_puts_a_replay_beside_its_parent(cells_run: tuple[Path, Path], tmp_
     assert code == 0, err
     replay_live = rrd_contents(tmp_path / "replay.rrd")
     assert _rows(replay_live, "/hdcn/state/yaw", "Scalars") == 160
-    assert _rows(replay_live, "/hdcn/state/rings", "LineStrips2D") == 0  # the network has no neurons to show
+    assert _rows(replay_live, "/hdcn/state/rings", "LineStrips2D") == 40  # the network's own bumps, every 4th
 
     code, _out, err = _cli("view", run, replay, "--save", tmp_path / "both.rrd")
     assert code == 0, err
@@ -232,7 +232,7 @@ def test_view_puts_a_replay_beside_its_parent(cells_run: tuple[Path, Path], tmp_
         assert _rows(c, f"{root}/hdcn/state/yaw", "Scalars") == 160
         assert _rows(c, f"{root}/vo/pose/trail", "LineStrips3D") == 160
     assert _rows(c, "/run/hdcn/state/rings", "LineStrips2D") == 40
-    assert "/ann/hdcn/state/rings" not in c
+    assert _rows(c, "/ann/hdcn/state/rings", "LineStrips2D") == 40  # learned activity beside the teacher's
     views = rrd_views(tmp_path / "both.rrd")
     world = next(v for v in views if v["kind"] == "3D" and v["name"].startswith("trajectories"))
     assert {"/run/vo/pose/trail", "/ann/vo/pose/trail"} <= set(world["contents"])
