@@ -61,11 +61,11 @@ class GcnParams(lc.TemplateCueParams):
     """Cells per unit of VO translation (NeuroSLAM: trans_v is already in cells)."""
 
     height_gain: float = 36.0 / (2.0 * math.pi)
-    """Learned/teacher: cells per unit of VO height change; the default 36 / (2 pi) reads height_v as
-    NeuroSLAM does, radians of 10-degree cells (one unit = 5.73 cells). (The earlier default, 1, moved
-    the z ring 5.7 times less than NeuroSLAM's: on the carpark's two decks the cells then failed to tell
-    the decks apart and, without vt, the map closed false loops: RMSE 12.97 m against 5.67 m.)
-    neuroslam: scales height_v before its own conversion."""
+    """Grid cells (z) per unit of VO height change, every backend; the default 36 / (2 pi) reads height_v
+    as NeuroSLAM does, radians of 10-degree cells (one unit = 5.73 cells). (The earlier learned/teacher
+    default, 1, moved the z ring 5.7 times less than NeuroSLAM's: on the carpark's two decks the cells
+    then told the decks apart too weakly and, without vt, the map closed false loops: RMSE 12.97 m
+    against 5.67 m.)"""
 
     cells_per_ring: float = 36.0
     """Cells in one turn of each axis ring (NeuroSLAM: 36; must be 36 for neuroslam)."""
@@ -261,7 +261,7 @@ class NeuroslamGc(GcBackend):
         vo_yaw = state.vo_yaw + odo.yaw_rot_v_rad
         v = p.trans_gain * odo.trans_v
         heading = _heading(p, hd, vo_yaw)
-        height_v = p.height_gain * odo.height_v
+        height_v = p.height_gain * CELL_RAD * odo.height_v  # NeuroSLAM's radians of 10-degree cells
         inject = None
         if match is not None:
             inject = (match.gc_x_cells, match.gc_y_cells, match.gc_z_cells, match.energy)

@@ -43,7 +43,8 @@ def test_shipped_weights_carry_their_training_record(network: str) -> None:
     stages = record["recipe"]["epochs_input"] + record["recipe"]["epochs"] + record["recipe"]["epochs_joint"]
     assert len(record["val_loss"]) == stages and record["val_loss"][-1] < 0.05 * max(record["val_loss"])
     meta = load_weights(path).meta
-    assert json.loads(meta["teacher"]) == record["teacher"] and json.loads(meta["sequences"]) == record["sequence_generator"]
+    assert json.loads(meta["teacher"]) == record["teacher"]
+    assert json.loads(meta["sequences"]) == record["sequence_generator"]
     assert record["command_wall_s"] <= 30 * 60
     mean, p99 = TARGETS[network]
     for f in _figures(network, record["fidelity"]):

@@ -280,8 +280,10 @@ class HdcPainter(Painter):
         out.append(Paint(f"{t}/heading", "hdc_ring", _heading_arrows(angles, self.CENTERS),
                          static=lambda: rr.Arrows2D.from_fields(colors=[color])))
         out.append(Paint(f"{t}/ring_base", "hdc_ring", static=lambda: _ring_base(self.CENTERS, ["yaw", "height"])))
+
         def both(m: HdcState) -> tuple[float, ...]:
-            return tuple(m.yaw_activity) + tuple(m.height_activity) if len(m.yaw_activity) == len(m.height_activity) else ()
+            same = len(m.yaw_activity) == len(m.height_activity)
+            return tuple(m.yaw_activity) + tuple(m.height_activity) if same else ()
 
         def teacher(m: HdcState) -> tuple[float, ...]:
             return tuple(m.teacher_yaw_activity) + tuple(m.teacher_height_activity)
