@@ -97,6 +97,7 @@ def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
     check_output(out, force)
     check_output(record_path(out), force)
     started = time.perf_counter()
+    cpu0 = time.process_time()
     try:
         from pipeline import training
     except ImportError as exc:
@@ -145,6 +146,7 @@ def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
         "data_s": round(float(data_s), 2),
         "wall_s": round(float(result.wall_s), 2),
         "command_wall_s": round(time.perf_counter() - started, 2),
+        "command_cpu_s": round(time.process_time() - cpu0, 2),  # this process; a shared host inflates the wall
         "settings": result.settings,
         "fidelity": fid,
         "versions": {lib: version(lib) for lib in ("torch", "numpy")},

@@ -125,7 +125,7 @@ def test_bad_weights_are_named(kitti_run: Path, tmp_path: Path) -> None:
 
     code, _o, err = _cli("run", str(kitti_run), "--stages", "hdcn", "-o", str(tmp_path / "o.mcap"),
                          "--set", f"hdcn.weights={shipped('gcn')}")
-    assert code == 1 and "gcn.npz" in err and "needs 37->2" in err, err
+    assert code == 1 and "gcn.npz" in err and "hdcn needs 1 ring(s) in and 2 decode terms out" in err, err
     code, _o, err = _cli("run", str(kitti_run), "--stages", "hdcn", "-o", str(tmp_path / "o.mcap"),
                          "--set", "hdcn.weights=/nonexistent/w.npz")
     assert code == 1 and "/nonexistent/w.npz not found" in err, err
@@ -185,7 +185,7 @@ def test_neuroslam_messages_carry_cells_and_provenance(neuroslam_runs: tuple[Pat
     md = Recording(neuroslam_runs[0]).metadata
     for stage in ("hdcn", "gcn"):
         assert md[f"pipeline.stage.{stage}"]["backend"] == "neuroslam"
-        assert md[f"pipeline.stage.{stage}"]["version"] == "2"
+        assert md[f"pipeline.stage.{stage}"]["version"] == "3"
 
 
 def test_neuroslam_stages_run_the_matlab_attractors_on_the_vo(neuroslam_runs: tuple[Path, Path],

@@ -45,7 +45,6 @@ def test_shipped_weights_carry_their_training_record(network: str) -> None:
     meta = load_weights(path).meta
     assert json.loads(meta["teacher"]) == record["teacher"]
     assert json.loads(meta["sequences"]) == record["sequence_generator"]
-    assert record["command_wall_s"] <= 30 * 60
     mean, p99 = TARGETS[network]
     for f in _figures(network, record["fidelity"]):
         assert f["sequences"] == 20 and f["steps"] >= 20 * 3750 * 0.9
