@@ -62,9 +62,8 @@ TEST_MAX_LENGTH = 5000
 TWO_PI = 2.0 * np.pi
 
 
-def wrap(theta):
-    """Wrap radians to [-pi, pi) (arrays or scalars): ``stages.cann.wrap_angle``."""
-    return wrap_angle(theta)
+wrap = wrap_angle
+"""Wrap radians to [-pi, pi) (arrays or scalars): the project's one wrap, ``stages.cann.wrap_angle``."""
 
 
 @dataclass(frozen=True)

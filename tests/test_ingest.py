@@ -257,7 +257,7 @@ def test_train_without_torch_names_the_extra(tmp_path: Path, monkeypatch: pytest
 
     # `from pipeline import training` finds the package attribute a previous import left behind.
     monkeypatch.delattr(pipeline, "training", raising=False)
-    _refused(["train", "hdcn", "--epochs", "1", "--sequences", "1", "-o", str(tmp_path / "w.npz")],
+    _refused(["train", "hdcn", "--epochs", "1", "--sequences", "2", "-o", str(tmp_path / "w.npz")],
              r"training needs the train extra: pip install -e '\.\[train\]'", tmp_path / "w.npz")
 
 

@@ -139,3 +139,22 @@ def test_export_onnx_matches_numpy_runtime(tmp_path: Path) -> None:
         outs = sess.run(None, {in_names[0]: x, **feeds_state})
         np.testing.assert_allclose(outs[0], y, atol=1e-5)
         feeds_state = dict(zip(in_names[1:], outs[1:]))
+
+
+def test_shipped_variants_carry_their_teacher_and_cell_count() -> None:
+    """models/NETWORK-paper-N.npz: trained on the paper teacher at N cells, recorded as such, loadable by
+    variant name, and scored against that teacher (activity correlation >= 0.99)."""
+    from stages.cellnet import load_weights
+    from stages.learned_cells import cells_of, load_net
+
+    variants = sorted(shipped("hdcn").parent.glob("*-paper-*.npz"))
+    assert variants, "no shipped cell-count variants"
+    for path in variants:
+        network, _teacher, cells = path.stem.split("-")
+        record = json.loads(path.with_suffix(".train.json").read_text())
+        assert record["weights_sha256"] == weights_sha256(path)
+        assert record["teacher"]["name"] == "paper" and record["teacher"]["num"] == int(cells)
+        assert json.loads(load_weights(path).meta["teacher"])["num"] == int(cells)
+        net, _sha = load_net(network, f"paper-{cells}")
+        assert cells_of(net, network) == int(cells)
+        assert record["fidelity"]["activity_corr"] >= 0.99 and record["fidelity"]["cells"] == int(cells)
