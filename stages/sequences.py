@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.cann import wrap_angle
+
 __all__ = [
     "KINDS", "RAMP", "CONSTANT", "PAUSE", "JUMP", "TRAIN_LENGTH", "TEST_MIN_LENGTH", "TEST_MAX_LENGTH",
     "SequenceSpec", "SequenceSample", "random_sequence", "random_batch", "random_batch_3d", "scoring_mask",
@@ -60,10 +62,8 @@ TEST_MAX_LENGTH = 5000
 TWO_PI = 2.0 * np.pi
 
 
-def wrap(theta):
-    """Wrap radians to [-pi, pi) (arrays or scalars)."""
-    w = np.remainder(np.asarray(theta, dtype=np.float64) + np.pi, TWO_PI) - np.pi
-    return np.where(w >= np.pi, w - TWO_PI, w)
+wrap = wrap_angle
+"""Wrap radians to [-pi, pi) (arrays or scalars): the project's one wrap, ``stages.cann.wrap_angle``."""
 
 
 @dataclass(frozen=True)

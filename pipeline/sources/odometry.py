@@ -61,6 +61,7 @@ from pipeline.rotations import quat_to_matrix
 from pipeline.sources.groundtruth import check_rotation
 from pipeline.sources.timestamps import MAX_NS, check_time_ns, parse_seconds
 from schemas import Pose, PoseInFrame, Quaternion, Vector3, VoOdometry
+from stages.cann import wrap_angle as _wrap
 
 ODOMETRY_FORMATS = ("tum", "kitti", "csv")
 AXES = ("robot", "camera", "zup-camera")
@@ -269,10 +270,6 @@ def read_odometry(path: Path, fmt: str, axes: str | None = None) -> PlanarTrack:
     if fmt == "tum":
         return read_tum(path, axes)
     return read_kitti(path, axes)
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 class OdometryConverter:
