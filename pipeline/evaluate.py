@@ -290,3 +290,122 @@ def evaluate(ref: PoseSeries, est: PoseSeries, *, align: str = "sim3", by: str =
     """Associate, align and measure (the module docstring defines every number)."""
     ref_index, est_index = associate(ref, est, by, max_diff_ns)
     return evaluate_pairs(ref, est, ref_index, est_index, align)
+
+
+# --- loop closure against ground truth ------------------------------------------------------------
+#
+# 6. Closures. A link of the experience map's final graph joining nodes created more than ``gap`` frames
+#    apart is a closure (odometric links join a node to the one made just before it). It is true when the
+#    ground truth at the two nodes' creation frames puts them within ``CLOSURE_DIST_M`` and
+#    ``CLOSURE_YAW_DEG`` of heading (the angle between the bodies' forward axes), else false.
+#    closure_precision = true / closures (NaN without closures).
+# 7. Revisit recall. A revisit frame is one within ``REVISIT_DIST_M`` and ``REVISIT_YAW_DEG`` of a frame
+#    at least ``REVISIT_PATH_M`` of ground-truth path earlier. At such a frame the map recalls the place
+#    when its active node was created at least ``REVISIT_PATH_M`` of path earlier (on an earlier visit)
+#    and the ground truth puts that node's creation within ``CLOSURE_DIST_M`` of the frame.
+#    revisit_recall = recalled revisit frames / revisit frames (NaN without revisit frames).
+
+CLOSURE_GAP_FRAMES = 30
+CLOSURE_DIST_M = 2.0
+CLOSURE_YAW_DEG = 30.0
+REVISIT_DIST_M = 1.5
+REVISIT_YAW_DEG = 20.0
+REVISIT_PATH_M = 40.0
+
+
+@dataclass(frozen=True)
+class ClosureScore:
+    """Closures of a map graph against ground truth (definitions 6-7 above)."""
+
+    link_from: np.ndarray
+    """Node index of each closure's two ends (``link_from``, ``link_to``) and whether it is true."""
+    link_to: np.ndarray
+    true: np.ndarray
+    revisit_frames: int
+    recalled_frames: int
+
+    @property
+    def closures(self) -> int:
+        return len(self.true)
+
+    @property
+    def false_closures(self) -> int:
+        return int(np.count_nonzero(~self.true))
+
+    @property
+    def closure_precision(self) -> float:
+        return float(np.mean(self.true)) if len(self.true) else math.nan
+
+    @property
+    def revisit_recall(self) -> float:
+        return self.recalled_frames / self.revisit_frames if self.revisit_frames else math.nan
+
+
+def forward_axes(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Unit forward (body x) axis of each orientation (N x 3), for heading comparisons in any world frame."""
+    f = quat_to_matrix(np.asarray(quat_xyzw, dtype=np.float64))[:, :, 0]
+    return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-300)
+
+
+def _within(xyz_a: np.ndarray, fwd_a: np.ndarray, xyz_b: np.ndarray, fwd_b: np.ndarray, dist: float,
+            yaw_deg: float) -> np.ndarray:
+    close = np.linalg.norm(xyz_a - xyz_b, axis=-1) <= dist
+    return close & (np.sum(fwd_a * fwd_b, axis=-1) >= math.cos(math.radians(yaw_deg)))
+
+
+def revisit_mask(xyz: np.ndarray, fwd: np.ndarray, *, dist: float = REVISIT_DIST_M, yaw_deg: float = REVISIT_YAW_DEG,
+                 path_m: float = REVISIT_PATH_M, chunk: int = 1024) -> np.ndarray:
+    """Per pose (in time order), whether it is a revisit: within ``dist`` and ``yaw_deg`` of a pose at least
+    ``path_m`` of path earlier. Blocks of ``chunk`` rows keep the pairwise test's memory bounded."""
+    n = len(xyz)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))]) if n else np.zeros(0)
+    out = np.zeros(n, dtype=bool)
+    cos_min = math.cos(math.radians(yaw_deg))
+    for a in range(0, n, chunk):
+        rows = np.arange(a, min(a + chunk, n))
+        # Only poses at least path_m earlier: j < last index with s[j] <= s[i] - path_m.
+        stop = int(np.searchsorted(s, s[rows[-1]] - path_m, side="right"))
+        if stop == 0:
+            continue
+        d = np.linalg.norm(xyz[rows, None, :] - xyz[None, :stop, :], axis=2)
+        c = fwd[rows] @ fwd[:stop].T
+        early = s[None, :stop] <= s[rows, None] - path_m
+        out[rows] = np.any((d <= dist) & (c >= cos_min) & early, axis=1)
+    return out
+
+
+def score_closures(node_frame: np.ndarray, link_from: np.ndarray, link_to: np.ndarray, frames: np.ndarray,
+                   node_at_frame: np.ndarray, gt_frames: np.ndarray, gt_xyz: np.ndarray, gt_quat: np.ndarray, *,
+                   gap: int = CLOSURE_GAP_FRAMES) -> ClosureScore:
+    """Definitions 6-7: ``node_frame`` (creation frame per node) and the links of the final graph;
+    ``frames``/``node_at_frame`` the map's active node per frame (its trajectory); the ground truth by
+    frame index. Nodes or frames without ground truth are left out (a closure needs both ends)."""
+    node_frame = np.asarray(node_frame, dtype=np.int64)
+    lf, lt = np.asarray(link_from, dtype=np.int64), np.asarray(link_to, dtype=np.int64)
+    gt_frames = np.asarray(gt_frames, dtype=np.int64)
+    order = np.argsort(gt_frames, kind="stable")
+    gf, gx, fwd = gt_frames[order], np.asarray(gt_xyz)[order], forward_axes(np.asarray(gt_quat)[order])
+
+    def lookup(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i = np.minimum(np.searchsorted(gf, f), max(len(gf) - 1, 0))
+        return i, (gf[i] == f) if len(gf) else np.zeros(len(f), dtype=bool)
+
+    fa, fb = node_frame[lf], node_frame[lt]
+    long = np.abs(fa - fb) > gap
+    ia, oka = lookup(fa)
+    ib, okb = lookup(fb)
+    keep = long & oka & okb
+    true = _within(gx[ia[keep]], fwd[ia[keep]], gx[ib[keep]], fwd[ib[keep]], CLOSURE_DIST_M, CLOSURE_YAW_DEG)
+
+    # Revisit recall over the map's frames that have ground truth, in frame order.
+    frames = np.asarray(frames, dtype=np.int64)
+    node_at_frame = np.asarray(node_at_frame, dtype=np.int64)
+    fi, okf = lookup(frames)
+    fi, nodes = fi[okf], node_at_frame[okf]
+    revisit = revisit_mask(gx[fi], fwd[fi])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gx, axis=0), axis=1))]) if len(gx) else gx
+    ni, okn = lookup(node_frame[nodes])
+    earlier = okn & (s[fi] - s[ni] >= REVISIT_PATH_M)
+    near = np.linalg.norm(gx[ni] - gx[fi], axis=1) <= CLOSURE_DIST_M
+    recalled = revisit & earlier & near
+    return ClosureScore(lf[keep], lt[keep], true, int(np.count_nonzero(revisit)), int(np.count_nonzero(recalled)))

@@ -52,8 +52,16 @@ def _matplotlib() -> tuple[type, type]:
     return FigureCanvasAgg, Figure
 
 
-def plot_topdown(path: Path, curves: list[Curve], title: str) -> tuple[str, str]:
-    """Draw ``curves`` top-down into ``path`` (PNG, PDF or SVG by suffix); returns the axes drawn."""
+TRUE_CLOSURE_COLOUR = "tab:green"
+FALSE_CLOSURE_COLOUR = "tab:red"
+
+
+def plot_topdown(path: Path, curves: list[Curve], title: str,
+                 segments: list[tuple[np.ndarray, bool]] | None = None) -> tuple[str, str]:
+    """Draw ``curves`` top-down into ``path`` (PNG, PDF or SVG by suffix); returns the axes drawn.
+
+    ``segments`` are loop closures, each a (2, 3) pair of ends in the curves' frame and whether ground
+    truth confirms it: true ones green, false ones red (thicker, drawn last so they are not hidden)."""
     path = Path(path)
     check_plot_path(path)
     canvas_cls, figure_cls = _matplotlib()
@@ -73,6 +81,12 @@ def plot_topdown(path: Path, curves: list[Curve], title: str) -> tuple[str, str]
             style = {"color": colours[c.group % len(colours)], "linewidth": 1.2 if c.kind == "vo" else 1.6,
                      "linestyle": "--" if c.kind == "vo" else "-"}
         ax.plot(c.xyz[:, a], c.xyz[:, b], label=c.label, **style)
+    for ok in (True, False):
+        ends = [seg for seg, t in (segments or []) if t == ok]
+        for i, seg in enumerate(ends):
+            ax.plot(seg[:, a], seg[:, b], color=TRUE_CLOSURE_COLOUR if ok else FALSE_CLOSURE_COLOUR,
+                    linewidth=0.8 if ok else 1.4, alpha=0.8,
+                    label=(f"{'true' if ok else 'false'} closures ({len(ends)})" if i == 0 else None))
     start = gts[0].xyz[0]
     ax.plot([start[a]], [start[b]], marker="o", color="black", linestyle="none", label="start")
     ax.set_xlabel(f"{AXIS_NAMES[a]} (m)")

@@ -438,3 +438,101 @@ def test_click_rejects_unknown_choices(tmp_path: Path) -> None:
     assert code == 2 and "--align" in err and "sim3" in err
     code, _o, err = _cli("eval")
     assert code == 2 and "RUNS" in err
+
+
+# --- loop closure scores (pipeline.evaluate 6-7) ---------------------------------------------------
+
+LAP = 50  # frames per lap, 1 m per frame: a 50 m circle driven twice
+
+
+def _two_laps() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    k = np.arange(2 * LAP)
+    ang = 2 * math.pi * k / LAP
+    radius = LAP / (2 * math.pi)
+    xyz = np.column_stack([radius * np.sin(ang), radius * (1 - np.cos(ang)), np.zeros(len(k))])
+    return k, xyz, _quats(np.array([_rot("z", a) for a in ang]))
+
+
+def _two_lap_map() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Nodes 0..49 made on lap 1 (frames 0..49); lap 2 re-uses nodes 0..24 at frames 50..74, then makes
+    nodes 50..74 at frames 75..99. Closures: 49->0 and 24->50 (true), 10->60 (frame 10 vs 85: 25 m of
+    arc apart, false); 0->20 joins frames only 20 apart (not a closure at the default gap)."""
+    node_frame = np.concatenate([np.arange(LAP), np.arange(75, 100)])
+    chain = [(i, i + 1) for i in range(LAP - 1)] + [(i, i + 1) for i in range(50, 74)]
+    links = chain + [(49, 0), (24, 50), (10, 60), (0, 20)]
+    lf, lt = (np.array(c) for c in zip(*links, strict=True))
+    active = np.concatenate([np.arange(LAP), np.arange(25), np.arange(50, 75)])
+    return node_frame, lf, lt, active
+
+
+def test_closure_scores_closed_form() -> None:
+    frames, xyz, quat = _two_laps()
+    node_frame, lf, lt, active = _two_lap_map()
+    s = ev.score_closures(node_frame, lf, lt, frames, active, frames, xyz, quat)
+    assert (s.closures, s.false_closures) == (3, 1)
+    assert s.closure_precision == pytest.approx(2 / 3)
+    assert sorted(zip(s.link_from.tolist(), s.true.tolist())) == [(10, False), (24, True), (49, True)]
+    # Revisit frames: lap 2 (50 m of path after lap 1, same place and heading) and frame 49 (1 m of chord
+    # and 7.2 degrees from frame 0, 49 m later); the map is on a lap-1 node at frames 50..74 only.
+    assert s.revisit_frames == LAP + 1
+    assert s.revisit_recall == pytest.approx(25 / 51)
+    # A smaller gap makes 0->20 a closure too, a false one (20 m of arc apart).
+    s10 = ev.score_closures(node_frame, lf, lt, frames, active, frames, xyz, quat, gap=10)
+    assert (s10.closures, s10.false_closures) == (4, 2)
+
+
+def test_closure_needs_the_same_heading() -> None:
+    frames, xyz, quat = _two_laps()
+    node_frame, lf, lt, active = _two_lap_map()
+    turned = quat.copy()
+    turned[LAP:] = _quats(np.array([_rot("z", 2 * math.pi * k / LAP + math.radians(40)) for k in range(LAP, 2 * LAP)]))
+    s = ev.score_closures(node_frame, lf, lt, frames, active, frames, xyz, turned)
+    # 24->50 now joins poses 40 degrees apart: false; lap 2 no longer revisits lap 1 (20-degree limit):
+    # only each lap's last frame revisits that lap's first (1 m, 7.2 degrees, 49 m later).
+    assert (s.closures, s.false_closures) == (3, 2)
+    assert np.flatnonzero(ev.revisit_mask(xyz, ev.forward_axes(turned))).tolist() == [49, 99]
+    assert s.revisit_frames == 2 and s.recalled_frames == 0
+
+
+def test_eval_reports_closures_from_the_final_graph(tmp_path: Path) -> None:
+    from schemas import ExpmapGraph
+
+    frames, xyz, quat = _two_laps()
+    node_frame, lf, lt, active = _two_lap_map()
+    n = len(frames)
+    times = T0 + DT * frames
+    path = tmp_path / "loops.mcap"
+    with RecordingWriter(path, force=True) as out:
+        out.add_channel("/groundtruth/pose", PoseInFrame)
+        out.add_channel("/expmap/graph", ExpmapGraph)
+        out.add_channel("/expmap/trajectory", Trajectory)
+        for k in range(n):
+            out.write("/groundtruth/pose", PoseInFrame(int(times[k]), "world", Pose(
+                Vector3(*xyz[k]), Quaternion(*quat[k]))), k, int(times[k]))
+        # An early partial snapshot with a false closure only: eval must read the last (final) graph.
+        out.write("/expmap/graph", ExpmapGraph(frame=60, num_nodes=75, node_frame=tuple(node_frame.tolist()),
+                                               link_from=(10,), link_to=(60,)), 60, int(times[60]))
+        out.write("/expmap/graph", ExpmapGraph(frame=n - 1, num_nodes=75, final=True,
+                                               node_frame=tuple(node_frame.tolist()),
+                                               link_from=tuple(lf.tolist()), link_to=tuple(lt.tolist())),
+                  n - 1, int(times[-1]))
+        noisy = xyz + 0.01 * np.sin(np.arange(n))[:, None]
+        out.write("/expmap/trajectory", Trajectory(
+            frame=n - 1, timestamp=int(times[-1]), frames=tuple(frames.tolist()),
+            timestamps=tuple(int(t) for t in times), x=tuple(noisy[:, 0]), y=tuple(noisy[:, 1]),
+            z=tuple(noisy[:, 2]), yaw=tuple(2 * math.pi * frames / LAP), node_id=tuple(active.tolist())),
+            n - 1, int(times[-1]))
+    js = tmp_path / "m.json"
+    code, stdout, stderr = _cli("eval", path, "--json", js)
+    assert code == 0, stderr
+    row = json.loads(js.read_text())[0]
+    assert (row["closures"], row["false_closures"]) == (3, 1)
+    assert row["closure_precision"] == pytest.approx(2 / 3) and row["revisit_recall"] == pytest.approx(25 / 51)
+    assert "precision" in stdout and "recall" in stdout
+    code, _o, stderr = _cli("eval", path, "--json", js, "--force", "--closure-gap", "10")
+    assert code == 0, stderr
+    assert json.loads(js.read_text())[0]["closures"] == 4
+    pytest.importorskip("matplotlib")
+    code, _o, stderr = _cli("eval", path, "--plot", tmp_path / "p.png")
+    assert code == 0, stderr
+    assert (tmp_path / "p.png").stat().st_size > 0

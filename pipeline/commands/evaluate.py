@@ -18,6 +18,8 @@ from pipeline.errors import PipelineError
 
 ASSOCIATIONS = ("auto", "frame", "time")
 TRAJECTORY_KINDS = ("vo", "expmap")
+GRAPH_TOPIC = "/expmap/graph"
+TRAJECTORY_TOPIC = "/expmap/trajectory"
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,10 @@ class Row:
     ate_rmse_m: float
     rpe_rmse_m: float
     scale: float
+    closures: int | None = None
+    false_closures: int | None = None
+    closure_precision: float | None = None
+    revisit_recall: float | None = None
 
     def percent(self, value: float) -> float:
         return 100.0 * value / self.path_length_m if self.path_length_m > 0 else math.nan
@@ -55,9 +61,70 @@ class Row:
             "mae_m": self.mae_m, "rmse_m": self.rmse_m, "mte_m": self.mte_m,
             "mae_pct": self.percent(self.mae_m), "rmse_pct": self.percent(self.rmse_m),
             "mte_pct": self.percent(self.mte_m), "ate_rmse_m": self.ate_rmse_m, "rpe_rmse_m": self.rpe_rmse_m,
-            "scale": self.scale,
+            "scale": self.scale, "closures": self.closures, "false_closures": self.false_closures,
+            "closure_precision": self.closure_precision, "revisit_recall": self.revisit_recall,
         }
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+
+
+def _final_graph(rec: Any) -> Any | None:
+    """The last ``/expmap/graph`` message (the final full graph; earlier ones may be partial snapshots)."""
+    from pipeline import codec
+    from schemas import ExpmapGraph
+
+    if GRAPH_TOPIC not in rec.channels or not rec.channels[GRAPH_TOPIC].message_count:
+        return None
+    last = None
+    for m in rec.messages([GRAPH_TOPIC]):
+        last = m
+    try:
+        return codec.from_proto(ExpmapGraph, rec.decoder(GRAPH_TOPIC)(last.data))
+    except codec.CodecError as exc:
+        raise PipelineError(f"{rec.path}: {GRAPH_TOPIC} at frame {last.frame}: {exc}") from None
+
+
+def _nodes_at_frames(rec: Any) -> tuple[Any, Any] | None:
+    """(frames, active node per frame) from ``/expmap/trajectory``, or None when it is absent."""
+    import numpy as np
+
+    from pipeline import codec
+    from schemas import Trajectory
+
+    if TRAJECTORY_TOPIC not in rec.channels or not rec.channels[TRAJECTORY_TOPIC].message_count:
+        return None
+    last = None
+    for m in rec.messages([TRAJECTORY_TOPIC]):
+        last = m
+    try:
+        traj = codec.from_proto(Trajectory, rec.decoder(TRAJECTORY_TOPIC)(last.data))
+    except codec.CodecError as exc:
+        raise PipelineError(f"{rec.path}: {TRAJECTORY_TOPIC} at frame {last.frame}: {exc}") from None
+    if len(traj.node_id) != len(traj.frames):
+        return None
+    return np.asarray(traj.frames, dtype=np.int64), np.asarray(traj.node_id, dtype=np.int64)
+
+
+def _closures(rec: Any, gt: Any, gap: int) -> Any | None:
+    """Closure metrics of a run's final graph against the ground truth (pipeline.evaluate, 6-7)."""
+    import numpy as np
+
+    from pipeline import evaluate as ev
+
+    graph = _final_graph(rec)
+    active = _nodes_at_frames(rec)
+    if graph is None or active is None:
+        return None
+    n = graph.num_nodes
+    lf, lt = np.asarray(graph.link_from, dtype=np.int64), np.asarray(graph.link_to, dtype=np.int64)
+    if len(graph.node_frame) != n or len(lf) != len(lt) or (len(lf) and max(lf.max(), lt.max()) >= n) \
+            or (len(active[1]) and active[1].max() >= n):
+        raise PipelineError(f"{rec.path}: {GRAPH_TOPIC} (final) has links or nodes out of range of its "
+                            f"{n} nodes")
+    frames = gt.poses.frames
+    if not (frames >= 0).any():
+        return None
+    return ev.score_closures(np.asarray(graph.node_frame), lf, lt, active[0], active[1], frames, gt.poses.xyz,
+                             gt.poses.quat_xyzw, gap=gap)
 
 
 def _unique_stems(paths: tuple[Path, ...]) -> list[str]:
@@ -131,16 +198,21 @@ def _atomic_write(path: Path, text: str) -> None:
 @click.option("--plot", "plot_path", type=click.Path(path_type=Path),
               help="Top-down plot of ground truth and aligned trajectories (.png, .pdf, .svg).")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write the table as JSON rows.")
+@click.option("--closure-gap", type=click.IntRange(min=1), default=30, show_default=True,
+              help="A map link joining nodes created more than this many frames apart is a loop closure.")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None, gt_times: Path | None,
             gt_axes: str, align: str, associate_by: str, max_diff: float, export_tum: Path | None,
-            plot_path: Path | None, json_path: Path | None, force: bool) -> None:
+            plot_path: Path | None, json_path: Path | None, closure_gap: int, force: bool) -> None:
     """Align each run's VO and experience-map trajectories to ground truth; print MAE, RMSE, MTE, ATE, RPE.
 
     Every trajectory is aligned separately (Umeyama, Sim(3) by default). Columns: frames, time cost
     (the stages' summed step times), ground-truth path length over the paired poses, MAE, RMSE and
     maximum trajectory error (MTE) in metres and in % of that length, ATE and RPE (evo's, RPE over
-    one-frame steps), and the alignment's scale.
+    one-frame steps), and the alignment's scale. Experience-map rows also score loop closure: closures
+    (final-graph links between nodes more than --closure-gap frames apart), false ones (ground truth more
+    than 2 m or 30 degrees apart), their precision, and revisit recall (share of revisit frames on which
+    the map is on a node from an earlier visit within 2 m).
     """
     from pipeline import evaluate as ev
     from pipeline import trajectories as tj
@@ -151,6 +223,7 @@ def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None,
     max_diff_ns = round(max_diff * 1e9)
     rows: list[Row] = []
     plotted: list[tuple[int, str, str, Any]] = []  # (run index, kind, label, xyz in the ground truth's frame)
+    segments: list[tuple[Any, bool]] = []  # closures to draw: (2 x 3 aligned ends, true?)
     exports: list[tuple[str, Any]] = []
     for index, (path, stem) in enumerate(zip(runs, _unique_stems(runs))):
         rec = Recording(path)
@@ -189,12 +262,19 @@ def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None,
             except ValueError as exc:
                 raise PipelineError(f"{path}:{topic}: {exc}") from None
             cost = tj.stage_time_s(rec, ["vo"] if kind == "vo" else None)
+            cl = _closures(rec, gt, closure_gap) if kind == "expmap" and by == "frame" else None
+            if cl is not None:
+                segments += _closure_segments(rec, cl, poses, result)
             rows.append(Row(
                 run=label, recording=str(path), trajectory=kind, topic=topic,
                 backends=run_backends, groundtruth=gt.source, align=align, associate=by, frames=len(poses),
                 matched=result.matched, time_cost_s=cost, path_length_m=result.path_length, mae_m=result.mae,
                 rmse_m=result.rmse, mte_m=result.mte, ate_rmse_m=result.ate_rmse, rpe_rmse_m=result.rpe_rmse,
-                scale=result.alignment.scale))
+                scale=result.alignment.scale,
+                closures=None if cl is None else cl.closures,
+                false_closures=None if cl is None else cl.false_closures,
+                closure_precision=None if cl is None else cl.closure_precision,
+                revisit_recall=None if cl is None else cl.revisit_recall))
             exports.append((f"{stem}.{kind}.tum", poses))
             plotted.append((index, kind, label, result.alignment.apply_points(poses.xyz)))
 
@@ -208,13 +288,17 @@ def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None,
     if export_tum is not None:
         _export(export_tum, exports, force)
     if plot_path is not None:
-        _plot(plot_path, plotted, align)
+        _plot(plot_path, plotted, align, segments)
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
     if value is None or not math.isfinite(value):
         return "--"
     return f"{value:.{digits}f}"
+
+
+def _count(value: int | None) -> str:
+    return "--" if value is None else str(value)
 
 
 def _print_table(rows: list[Row], align: str, max_diff: float) -> None:
@@ -224,13 +308,14 @@ def _print_table(rows: list[Row], align: str, max_diff: float) -> None:
     click.echo(f"alignment: {'Sim(3)' if align == 'sim3' else 'SE(3)'} Umeyama, each trajectory on its own; "
                f"poses paired by {', '.join(how)}")
     header = ["run", "trajectory", "frames", "matched", "time_s", "path_m", "MAE_m", "MAE_%", "RMSE_m", "RMSE_%",
-              "MTE_m", "MTE_%", "ATE_m", "RPE_m", "scale"]
+              "MTE_m", "MTE_%", "ATE_m", "RPE_m", "scale", "closures", "false", "precision", "recall"]
     table = [header]
     for r in rows:
         table.append([r.run, r.trajectory, str(r.frames), str(r.matched), _fmt(r.time_cost_s), _fmt(r.path_length_m),
                       _fmt(r.mae_m), _fmt(r.percent(r.mae_m), 2), _fmt(r.rmse_m), _fmt(r.percent(r.rmse_m), 2),
                       _fmt(r.mte_m), _fmt(r.percent(r.mte_m), 2), _fmt(r.ate_rmse_m), _fmt(r.rpe_rmse_m),
-                      _fmt(r.scale, 4)])
+                      _fmt(r.scale, 4), _count(r.closures), _count(r.false_closures),
+                      _fmt(r.closure_precision), _fmt(r.revisit_recall)])
     widths = [max(len(line[i]) for line in table) for i in range(len(header))]
     for line in table:
         cells = [line[0].ljust(widths[0]), line[1].ljust(widths[1])]
@@ -258,7 +343,24 @@ def _export(folder: Path, exports: list[tuple[str, Any]], force: bool) -> None:
                f"RUN.vo.tum -as)", err=True)
 
 
-def _plot(path: Path, plotted: list[tuple[int, str, str, Any]], align: str) -> None:
+def _closure_segments(rec: Any, cl: Any, poses: Any, result: Any) -> list[tuple[Any, bool]]:
+    """Each closure as the aligned map positions at its two nodes' creation frames."""
+    import numpy as np
+
+    graph = _final_graph(rec)
+    node_frame = np.asarray(graph.node_frame, dtype=np.int64)
+    aligned = result.alignment.apply_points(poses.xyz)
+    where = {int(f): i for i, f in enumerate(poses.frames)}
+    out = []
+    for a, b, ok in zip(cl.link_from, cl.link_to, cl.true, strict=True):
+        ia, ib = where.get(int(node_frame[a])), where.get(int(node_frame[b]))
+        if ia is not None and ib is not None:
+            out.append((np.stack([aligned[ia], aligned[ib]]), bool(ok)))
+    return out
+
+
+def _plot(path: Path, plotted: list[tuple[int, str, str, Any]], align: str,
+          segments: list[tuple[Any, bool]] | None = None) -> None:
     import numpy as np
 
     from pipeline.plot import Curve, plot_topdown
@@ -274,6 +376,6 @@ def _plot(path: Path, plotted: list[tuple[int, str, str, Any]], align: str) -> N
         if kind == "gt" and any(c.kind == "gt" for c in curves):
             name = f"ground truth {index + 1}"
         curves.append(Curve(name, np.asarray(xyz), kind, index))
-    plane = plot_topdown(path, curves, "top-down view in the ground-truth frame; "
+    plane = plot_topdown(path, curves, segments=segments or [], title="top-down view in the ground-truth frame; "
                          f"{'Sim(3)' if align == 'sim3' else 'SE(3)'} Umeyama alignment per trajectory")
     click.echo(f"wrote {path} ({plane[0]}-{plane[1]} plane)", err=True)
