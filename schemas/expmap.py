@@ -50,6 +50,16 @@ class ExpmapGraph:
     """Times so far an existing node other than the active one was activated (dead reckoning reset to it)."""
     hash_collisions: int = 0
     """Times so far a re-entered template had more than one experience below the threshold (nothing done)."""
+    link_closure: tuple[bool, ...] = ()
+    """Per link, whether it was made by activating an existing node (a place match), not by creating one."""
+    link_weight: tuple[float, ...] = ()
+    """Per link, the pose-graph solve's robust-kernel weight (1: fully trusted, near 0: rejected as an
+    outlier); empty when the map was not solved as a pose graph (``expmap.solver=relax``)."""
+    closures_accepted: int = 0
+    """Loop closures onto a far place (beyond ``near_xy``) that passed verification so far."""
+    closures_rejected: int = 0
+    """Place matches that failed verification so far (height gate, implausible correction, or a sequence
+    of matches that did not agree)."""
 
 
 @dataclass(frozen=True)

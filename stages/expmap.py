@@ -46,11 +46,13 @@ from pipeline.stage import FrameInputs, Port, StageError
 from schemas import ExpmapGraph, GcState, HdcState, Pose, PoseInFrame, Quaternion, Trajectory, Vector3, VoOdometry
 from schemas import VtMatch
 from stages import expmap_graph as eg
+from stages import pose_graph as pg
 
 POSE_TOPIC = "/expmap/pose"
 GRAPH_TOPIC = "/expmap/graph"
 TRAJECTORY_TOPIC = "/expmap/trajectory"
 MAP_FRAME_ID = "map"
+SOLVERS = ("graph", "relax")
 
 
 def _finite(value: float) -> bool:
@@ -96,6 +98,94 @@ class ExpmapParams:
     cells_per_ring: float = 36.0
     """Cells in one turn of every GC and HDC ring, for the circular deltas of eq. 14 (NeuroSLAM: 36)."""
 
+    solver: str = "graph"
+    """How links correct the map: ``"graph"``, a pose-graph solve (``stages.pose_graph``: nonlinear least
+    squares over x, y, z, yaw with a robust kernel on closures) when a verified closure is accepted and
+    to convergence at the end; ``"relax"``, NeuroSLAM's eq. 17 sweeps every frame (``loops``,
+    ``correction``) and the eq. 17 fixed point at the end (``final_solve``)."""
+
+    verify: bool = True
+    """Verify place matches before they close a loop (module docstring, "Verification"); false: the
+    paper's matching rules (eq. 14 alone, or NeuroSLAM's template gating)."""
+
+    near_xy: float = 1.0
+    """A matched node within this of the map's current pose (VO units) is the same place without further
+    checks (re-entering a place the map already agrees on); farther ones need verification. Also the
+    largest spacing of nodes created while the cells or template stay on one node."""
+
+    near_yaw_deg: float = 20.0
+    """Largest yaw difference (degrees) for a matched node to count as near (``near_xy``)."""
+
+    height_gate: float = 1.0
+    """A matched node more than this above or below the map's current pose (VO units) is another deck:
+    never a closure (a multi-storey carpark's decks look alike)."""
+
+    seq_matches: int = 3
+    """Verification by sequence (SeqSLAM's idea): this many successive matches, each onto a different
+    earlier node (a new template with vt), whose implied map corrections agree, before a closure is
+    accepted."""
+
+    seq_xy: float = 1.0
+    """Largest difference (VO units) between successive implied corrections of one sequence."""
+
+    seq_yaw_deg: float = 10.0
+    """Largest yaw difference (degrees) between successive implied corrections of one sequence."""
+
+    min_loop: float = 10.0
+    """A far match must be onto a node created at least this much travel ago (VO units): the nodes just
+    behind the current pose are the same stretch of road, not a loop."""
+
+    unique_gap: float = 3.0
+    """Uniqueness: the plausible matched nodes of one frame are grouped into visits (runs of nodes whose
+    creation odometers lie less than this apart, VO units); more than one visit fits is an ambiguous
+    place (a corridor of repeated segments, a template seen in several places) and the match is
+    rejected, like NeuroSLAM's hash collision."""
+
+    seq_gap: int = 15
+    """Largest number of frames between two successive matches of one sequence."""
+
+    corr_xy: float = 1.0
+    """Odometric plausibility: a closure that turns the map by ``dyaw`` may move its current pose by at
+    most ``corr_xy + (corr_rate + |dyaw| / 2) * d`` (VO units), d the distance travelled since the last
+    accepted closure: a heading error growing steadily to dyaw over d displaces the end by about
+    d dyaw / 2, on top of the drift in length."""
+
+    corr_rate: float = 0.05
+    """Share of the distance travelled since the last accepted closure that the odometry may have
+    drifted in length (0.05: 5 %, about three times the synthetic routes' VO drift)."""
+
+    corr_yaw_deg: float = 10.0
+    """A closure may turn the map's current pose by at most ``corr_yaw_deg + corr_turn_rate * turned``
+    degrees, ``turned`` the VO's summed absolute yaw change since the last accepted closure."""
+
+    corr_turn_rate: float = 0.15
+    """Yaw error allowed per degree turned (0.15: a VO whose turns are 15 % off still closes; the scanline
+    VO's are about 7 % off on the synthetic routes: 24 degrees after a full loop)."""
+
+    odo_xy: float = 0.05
+    """Pose graph: odometric translation noise, VO units per sqrt(VO unit) travelled."""
+
+    odo_yaw: float = 0.02
+    """Pose graph: odometric yaw noise, radians per sqrt(VO unit) travelled."""
+
+    odo_turn: float = 0.1
+    """Pose graph: odometric yaw noise from turning, radians per sqrt(radian) turned."""
+
+    closure_xy: float = 0.3
+    """Pose graph: extra translation noise of a place-match link, VO units."""
+
+    closure_yaw: float = 0.05
+    """Pose graph: extra yaw noise of a place-match link, radians."""
+
+    kernel: float = 5.0
+    """Pose graph: Cauchy kernel width on place-match links, sigmas (<= 0: plain least squares)."""
+
+    online_iterations: int = 5
+    """Pose graph: Gauss-Newton iterations after each accepted closure, during the run."""
+
+    final_iterations: int = 30
+    """Pose graph: largest number of Gauss-Newton iterations of the final solve (stops on convergence)."""
+
     def __post_init__(self) -> None:
         for name in ("threshold", "template_threshold", "mu_gc", "mu_hdc", "correction", "cells_per_ring"):
             value = getattr(self, name)
@@ -119,6 +209,35 @@ class ExpmapParams:
             raise ValueError(f"capacity must be >= 1, got {self.capacity}")
         if self.cells_per_ring <= 0:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        for name in ("near_xy", "near_yaw_deg", "height_gate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "corr_xy", "corr_rate",
+                     "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "closure_xy", "closure_yaw", "kernel"):
+            value = getattr(self, name)
+            if not _finite(value) or (value < 0 and name != "kernel"):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.odo_xy <= 0 or self.odo_yaw <= 0:
+            raise ValueError(f"odo_xy and odo_yaw must be > 0, got {self.odo_xy}, {self.odo_yaw}")
+        for name in ("seq_matches", "seq_gap", "online_iterations", "final_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def noise(self) -> pg.LinkNoise:
+        """The pose graph's link noise model from these parameters."""
+        return pg.LinkNoise(xy_per_sqrt_unit=self.odo_xy, z_per_sqrt_unit=self.odo_xy,
+                            yaw_per_sqrt_unit=self.odo_yaw, yaw_per_sqrt_rad=self.odo_turn, closure_xy=self.closure_xy,
+                            closure_yaw=self.closure_yaw, kernel=self.kernel)
+
+
+@dataclass(frozen=True)
+class Sequence:
+    """Successive far matches under verification: the last matched node, its frame, the implied
+    correction (x, y, z, yaw: node pose minus the map's current pose) and how many agreed so far."""
+
+    node: int
+    frame: int
+    delta: tuple[float, float, float, float]
+    count: int
 
 
 @dataclass
@@ -141,11 +260,27 @@ class ExpmapState:
     rec_node: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     rec_local: np.ndarray = field(default_factory=lambda: np.zeros((4, 0)))
     num_frames: int = 0
+    travelled: float = 0.0
+    """VO units travelled since the last accepted far closure (the odometric plausibility's d)."""
+    turned: float = 0.0
+    """Degrees turned (summed absolute VO yaw change) since the last accepted far closure."""
+    odometer: float = 0.0
+    """VO units travelled since the first frame."""
+    node_odometer: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """``odometer`` when each node was created (entries ``[:graph.num_nodes]``)."""
+    seq: Sequence | None = None
+    """The sequence of agreeing far matches being verified, if any."""
+    accepted: int = 0
+    rejected: int = 0
+    weights: np.ndarray | None = None
+    """Each link's robust-kernel weight from the last pose-graph solve (None before any)."""
 
     def copy(self) -> ExpmapState:
         return ExpmapState(self.graph.copy(), self.local.copy(), self.current, self.prev_template,
                            self.loop_closures, self.hash_collisions, self.rec_frame.copy(), self.rec_time.copy(),
-                           self.rec_node.copy(), self.rec_local.copy(), self.num_frames)
+                           self.rec_node.copy(), self.rec_local.copy(), self.num_frames, self.travelled, self.turned, self.odometer,
+                           self.node_odometer.copy(), self.seq,
+                           self.accepted, self.rejected, None if self.weights is None else self.weights.copy())
 
     def record(self, frame: int, t_ns: int) -> None:
         if self.num_frames == len(self.rec_frame):
@@ -196,11 +331,19 @@ class ExpmapStage:
             # The first node is the zero pose (the paper's initial state) before the first frame's motion,
             # holding the first decoded cells (the earliest we have); that motion is its first offset.
             state.current = eg.add_node(g, np.zeros(4), cells, inputs.frame, 0)
-        if vt is None:
+            self._stamp(state)
+        step = math.hypot(odo.trans_v, odo.height_v)
+        state.travelled += step
+        state.odometer += step
+        state.turned += abs(math.degrees(odo.yaw_rot_v_rad))
+        if ctx.verify:
+            self._match_verified(ctx, state, cells, inputs.frame, vt)
+        elif vt is None:
             self._match_all(ctx, state, cells, inputs.frame)
         else:
             self._match_template(ctx, state, cells, inputs.frame, vt)
-        eg.relax(g, ctx.correction, ctx.loops)
+        if ctx.solver == "relax":
+            eg.relax(g, ctx.correction, ctx.loops)
         state.record(inputs.frame, inputs.timestamp)
         p = g.pose[:, state.current]
         out: dict[str, object] = {POSE_TOPIC: PoseInFrame(
@@ -217,8 +360,10 @@ class ExpmapStage:
             return {}
         frame, t_ns = int(state.rec_frame[n - 1]), int(state.rec_time[n - 1])
         nodes = state.rec_node[:n]
-        if ctx.final_solve:
+        if ctx.final_solve and ctx.solver == "relax":
             eg.solve(state.graph)
+        elif ctx.final_solve:
+            self._solve(ctx, state, ctx.final_iterations)
         poses = eg.compose(state.graph.pose[:, nodes], state.rec_local[:, :n])
         traj = Trajectory(frame=frame, timestamp=t_ns, frames=tuple(state.rec_frame[:n].tolist()),
                           timestamps=tuple(state.rec_time[:n].tolist()), x=_floats(poses[0]),
@@ -248,6 +393,15 @@ class ExpmapStage:
         eg.add_link(g, state.current, new, geom)
         state.current = new
         state.local[:] = 0.0
+        ExpmapStage._stamp(state)
+
+    @staticmethod
+    def _stamp(state: ExpmapState) -> None:
+        """Record the odometer at the newest node's creation."""
+        i = state.graph.num_nodes - 1
+        if i >= len(state.node_odometer):
+            state.node_odometer = eg.grown(state.node_odometer, max(2 * len(state.node_odometer), i + 1))
+        state.node_odometer[i] = state.odometer
 
     @staticmethod
     def _activate(state: ExpmapState, target: int) -> None:
@@ -256,10 +410,124 @@ class ExpmapStage:
             return
         g = state.graph
         if not eg.has_link(g, state.current, target):
-            eg.add_link(g, state.current, target, eg.link_geometry(state.local))
+            eg.add_link(g, state.current, target, eg.link_geometry(state.local), closure=True)
         state.current = target
         state.local[:] = 0.0
         state.loop_closures += 1
+
+    # --- verified matching (module docstring, "Verification") ---------------------------------------
+
+    @staticmethod
+    def _solve(ctx: ExpmapParams, state: ExpmapState, iterations: int) -> None:
+        """The pose-graph solve over the whole map, in place (``stages.pose_graph``)."""
+        g = state.graph
+        n, k = g.num_nodes, g.num_links
+        if k < n:  # a tree: every link holds as placed (eq. 16)
+            return
+        pose, weights, _it = pg.optimise(g.pose[:, :n], g.link_from[:k], g.link_to[:k], g.geom[:, :k],
+                                         g.link_closure[:k], ctx.noise(), iterations=iterations)
+        g.pose[:, :n] = pose
+        state.weights = weights
+
+    def _candidates(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray,
+                    vt: VtMatch | None, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Nodes the place recognition proposes and their eq. 14 scores: the current template's nodes, or
+        (without templates) the nodes whose cells score below ``threshold``."""
+        g = state.graph
+        if vt is None:
+            s = eg.scores(g.cells[:, : g.num_nodes], cells, ctx.mu_gc, ctx.mu_hdc, ctx.cells_per_ring)
+            cand = np.flatnonzero(s < ctx.threshold)
+            return cand, s[cand]
+        if vt.template_id < 1:
+            raise StageError(f"stage expmap: /vt/match at frame {frame} has template_id {vt.template_id}; "
+                             f"templates count from 1")
+        cand = np.flatnonzero(g.template[: g.num_nodes] == vt.template_id)
+        return cand, np.zeros(len(cand))
+
+    def _match_verified(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray, frame: int,
+                        vt: VtMatch | None) -> None:
+        g = state.graph
+        template = 0 if vt is None else vt.template_id
+        cand, score = self._candidates(ctx, state, cells, vt, frame)
+        now = eg.compose(g.pose[:, state.current: state.current + 1], state.local[:, None])[:, 0]
+        delta = g.pose[:, cand] - now[:, None]
+        delta[3] = eg.wrap_angle(delta[3])
+        dxy = np.hypot(delta[0], delta[1])
+        dyaw = np.degrees(np.abs(delta[3]))
+        level = np.abs(delta[2]) <= ctx.height_gate
+        near = level & (dxy <= ctx.near_xy) & (dyaw <= ctx.near_yaw_deg)
+        if near.any():
+            # The same place in the map as it stands: re-enter the nearest such node.
+            self._activate(state, int(cand[near][np.argmin(dxy[near])]))
+            state.prev_template = template
+            return
+        fresh = vt is None or template != state.prev_template
+        old = ~near & (state.odometer - state.node_odometer[cand] >= ctx.min_loop)
+        far = old & level
+        if far.any() and fresh:
+            allowed_yaw = ctx.corr_yaw_deg + ctx.corr_turn_rate * state.turned
+            allowed_xy = ctx.corr_xy + (ctx.corr_rate + 0.5 * np.abs(delta[3])) * state.travelled
+            plausible = far & (dxy <= allowed_xy) & (dyaw <= allowed_yaw)
+            if self._verify(ctx, state, cand, score, delta, plausible, frame):
+                state.prev_template = template
+                return
+        elif fresh and old.any():
+            state.rejected += 1  # only other decks matched (height gate)
+        state.prev_template = template
+        # No node of this place is near: a new node (while the place stays the same, the next frames find
+        # it near and stay on it, so nodes are at most near_xy apart).
+        self._create(state, cells, frame, template)
+
+    def _verify(self, ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, score: np.ndarray,
+                delta: np.ndarray, plausible: np.ndarray, frame: int) -> bool:
+        """Feed one far match into the sequence check; True when it completed a verified closure. Of the
+        candidates that agree, the best-scoring (eq. 14) is the node matched; ties go to the one whose
+        correction is closest to the sequence's (or, starting a sequence, the smallest)."""
+        if not plausible.any():
+            state.rejected += 1
+            state.seq = None
+            return False
+        idx = np.flatnonzero(plausible)
+        made = np.sort(state.node_odometer[cand[idx]])
+        if np.any(np.diff(made) >= ctx.unique_gap):
+            state.rejected += 1  # ambiguous: several places fit
+            state.seq = None
+            return False
+        seq = state.seq
+        if seq is not None and frame - seq.frame <= ctx.seq_gap:
+            prev = np.array(seq.delta)
+            dpos = np.hypot(delta[0, idx] - prev[0], delta[1, idx] - prev[1])
+            dang = np.degrees(np.abs(eg.wrap_angle(delta[3, idx] - prev[3])))
+            agree = (dpos <= ctx.seq_xy) & (dang <= ctx.seq_yaw_deg) & (cand[idx] != seq.node)
+            if agree.any():
+                sel = idx[agree]
+                i = int(sel[np.lexsort((dpos[agree], score[sel]))[0]])
+                state.seq = Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), seq.count + 1)
+            elif np.any(cand[idx] == seq.node):
+                return False  # the same node again: no new evidence either way
+            else:
+                state.rejected += 1
+                i = self._best(idx, score, delta)
+                state.seq = Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), 1)
+        else:
+            i = self._best(idx, score, delta)
+            state.seq = Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), 1)
+        if state.seq.count < ctx.seq_matches:
+            return False
+        self._activate(state, state.seq.node)
+        state.seq = None
+        state.accepted += 1
+        state.travelled = state.turned = 0.0
+        if ctx.solver == "graph":
+            self._solve(ctx, state, ctx.online_iterations)
+        return True
+
+    @staticmethod
+    def _best(idx: np.ndarray, score: np.ndarray, delta: np.ndarray) -> int:
+        """Of candidates ``idx``, the best score, then the smallest correction."""
+        return int(idx[np.lexsort((np.hypot(delta[0, idx], delta[1, idx]), score[idx]))[0]])
+
+    # --- the paper's matching (verify=false) -------------------------------------------------------
 
     def _match_all(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray, frame: int) -> None:
         g = state.graph
@@ -310,4 +578,6 @@ class ExpmapStage:
             node_hdc_yaw=_floats(cells[3]), node_hdc_height=_floats(cells[4]),
             link_d_xy=_floats(geom[0]), link_d_z=_floats(geom[1]), link_heading=_floats(geom[2]),
             link_facing=_floats(geom[3]), loop_closures=state.loop_closures,
-            hash_collisions=state.hash_collisions)
+            hash_collisions=state.hash_collisions, link_closure=tuple(g.link_closure[:k].tolist()),
+            link_weight=() if state.weights is None or len(state.weights) != k else _floats(state.weights),
+            closures_accepted=state.accepted, closures_rejected=state.rejected)

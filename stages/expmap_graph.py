@@ -60,7 +60,8 @@ class ExpMapArrays:
     ``pose`` (4, capacity) is x, y, z, yaw; ``cells`` (5, capacity) the decoded gc x, gc y, gc z, hdc yaw,
     hdc height in cells, wrapped onto [0, ring); ``template`` the visual template a node was created under
     (0: none); ``degree`` the number of links touching the node (float, it divides the relaxation's
-    correction); ``geom`` (4, link capacity) is d_xy, d_z, heading, facing.
+    correction); ``geom`` (4, link capacity) is d_xy, d_z, heading, facing; ``link_closure`` marks links
+    made by a place match (activating an existing node) rather than by creating a node.
     """
 
     pose: np.ndarray
@@ -71,13 +72,14 @@ class ExpMapArrays:
     link_from: np.ndarray
     link_to: np.ndarray
     geom: np.ndarray
+    link_closure: np.ndarray
     num_nodes: int = 0
     num_links: int = 0
 
     def copy(self) -> ExpMapArrays:
         return ExpMapArrays(self.pose.copy(), self.cells.copy(), self.frame.copy(), self.template.copy(),
                             self.degree.copy(), self.link_from.copy(), self.link_to.copy(), self.geom.copy(),
-                            self.num_nodes, self.num_links)
+                            self.link_closure.copy(), self.num_nodes, self.num_links)
 
     @property
     def node_capacity(self) -> int:
@@ -93,7 +95,7 @@ def new_map(capacity: int) -> ExpMapArrays:
     c = max(int(capacity), 1)
     return ExpMapArrays(pose=np.zeros((4, c)), cells=np.zeros((5, c)), frame=np.zeros(c, np.int64),
                         template=np.zeros(c, np.int64), degree=np.zeros(c), link_from=np.zeros(c, np.int64),
-                        link_to=np.zeros(c, np.int64), geom=np.zeros((4, c)))
+                        link_to=np.zeros(c, np.int64), geom=np.zeros((4, c)), link_closure=np.zeros(c, bool))
 
 
 def grown(a: np.ndarray, size: int) -> np.ndarray:
@@ -118,14 +120,16 @@ def add_node(m: ExpMapArrays, pose: np.ndarray, cells: np.ndarray, frame: int, t
     return i
 
 
-def add_link(m: ExpMapArrays, a: int, b: int, geom: np.ndarray) -> int:
-    """Append link ``a -> b`` holding the pose change ``geom`` = (d_xy, d_z, heading, facing); returns its index."""
+def add_link(m: ExpMapArrays, a: int, b: int, geom: np.ndarray, closure: bool = False) -> int:
+    """Append link ``a -> b`` holding the pose change ``geom`` = (d_xy, d_z, heading, facing); returns its
+    index. ``closure``: made by a place match (the pose graph gives it a robust kernel)."""
     if m.num_links == m.link_capacity:
         size = 2 * m.link_capacity
         m.link_from, m.link_to = grown(m.link_from, size), grown(m.link_to, size)
-        m.geom = grown(m.geom, size)
+        m.geom, m.link_closure = grown(m.geom, size), grown(m.link_closure, size)
     k = m.num_links
     m.link_from[k], m.link_to[k] = a, b
+    m.link_closure[k] = closure
     m.geom[:, k] = geom
     m.degree[a] += 1.0
     m.degree[b] += 1.0

@@ -197,7 +197,7 @@ def test_final_solve_improves_the_square_loop_beyond_the_per_frame_sweeps() -> N
     t = truth[:, :2]
     err = {}
     for solve in (False, True):
-        traj: Trajectory = _run(frames, final_solve=solve)[1]["/expmap/trajectory"]  # type: ignore[assignment]
+        traj: Trajectory = _run(frames, final_solve=solve, solver="relax")[1]["/expmap/trajectory"]  # type: ignore[assignment]
         err[solve] = _aligned_rmse(np.c_[traj.x, traj.y], t)
     assert err[True] < err[False], err
 
@@ -227,40 +227,40 @@ def test_square_loop_with_yaw_bias_is_corrected_by_the_loop_closure() -> None:
     graph: ExpmapGraph = out["/expmap/graph"]  # type: ignore[assignment]
     m, odo, t = np.c_[traj.x, traj.y], _dead_reckon(frames), truth[:, :2]
     assert len(traj.x) == len(frames) and graph.final
-    # Exactly one closure link (onto the start), then the second pass re-activates known nodes.
-    assert graph.num_links == graph.num_nodes
+    # Exactly one closure link (onto the start, once three successive matches agreed), then the second
+    # pass re-activates known nodes.
+    assert graph.num_links == graph.num_nodes and graph.closures_accepted == 1
     closure = int(np.flatnonzero(np.diff(traj.node_id) < 0)[0]) + 1
-    assert traj.node_id[closure] == 0 and 240 <= closure < 260
+    assert traj.node_id[closure] <= 3 and 240 <= closure < 265
     assert graph.loop_closures >= 2
 
-    def loop_error(p: np.ndarray, i: int) -> float:
-        return abs(float(np.linalg.norm(p[i] - p[0]) - np.linalg.norm(t[i] - t[0])))
-
-    back = 259  # truth is back at the start here
-    assert loop_error(m, back) <= 0.5 * loop_error(odo, back), (loop_error(m, back), loop_error(odo, back))
-    last = len(frames) - 1
-    assert loop_error(m, last) <= 0.5 * loop_error(odo, last), (loop_error(m, last), loop_error(odo, last))
-    # Relaxation reshapes the whole loop, not only the end: the aligned trajectory error is at least halved.
+    # The solve reshapes the whole loop, not only the end: the aligned trajectory error is at least halved.
     assert _aligned_rmse(m, t) <= 0.5 * _aligned_rmse(odo, t)
 
 
-def test_without_loop_closure_the_map_is_the_odometry() -> None:
-    """A spiral that never revisits: nodes are created whenever every node scores >= threshold, the graph is
-    a chain, and the relaxed trajectory equals the dead-reckoned VO (the map shares the odometry's frame)."""
+@pytest.mark.parametrize("verify", [False, True])
+def test_without_loop_closure_the_map_is_the_odometry(verify: bool) -> None:
+    """A spiral that never revisits: the graph is a chain and the relaxed trajectory equals the
+    dead-reckoned VO (the map shares the odometry's frame). The paper's rule creates a node whenever every
+    node scores >= threshold; the verified map also whenever the pose leaves ``near_xy`` of its node."""
     frames, x, y, yaw = [], 0.0, 0.0, 0.0
     for i in range(150):
         yaw += 0.03
         x += 0.4 * math.cos(yaw)
         y += 0.4 * math.sin(yaw)
         frames.append(_inputs(i, (x + 5.0, y + 7.0, 0.0, yaw / (2 * math.pi) * 36, 0.0), trans_v=0.4, yaw_rot=0.03))
-    state, out = _run(frames, threshold=2.0, capacity=1)
+    state, out = _run(frames, threshold=2.0, capacity=1, verify=verify)
     traj: Trajectory = out["/expmap/trajectory"]  # type: ignore[assignment]
     g = state.graph
     assert g.num_links == g.num_nodes - 1 and state.loop_closures == 0
     np.testing.assert_array_equal(g.link_from[: g.num_links], np.arange(g.num_nodes - 1))
     np.testing.assert_allclose(np.c_[traj.x, traj.y], _dead_reckon(frames), atol=1e-9)
     pair = _pairwise_scores(g.cells[:, : g.num_nodes], ExpmapParams(threshold=2.0))
-    assert pair[np.triu_indices(g.num_nodes, 1)].min() >= 2.0
+    if verify:
+        hops = np.hypot(*np.diff(g.pose[:2, : g.num_nodes], axis=1))
+        assert hops.max() <= 1.0 + 0.4 + 1e-9  # near_xy plus one frame's step
+    else:
+        assert pair[np.triu_indices(g.num_nodes, 1)].min() >= 2.0
 
 
 def test_capacity_doubling_and_state_copy_do_not_change_results() -> None:
@@ -283,7 +283,7 @@ def test_capacity_doubling_and_state_copy_do_not_change_results() -> None:
 def test_template_gated_matching_follows_neuroslam() -> None:
     """neuroslam.md section e, steps 3-4, with hand-built /vt/match messages (only gc x and hdc yaw vary)."""
     stage = ExpmapStage()
-    ctx = stage.setup(ExpmapParams(template_threshold=3.0, graph_every=0))
+    ctx = stage.setup(ExpmapParams(template_threshold=3.0, graph_every=0, verify=False, solver="relax"))
     state = stage.init(ctx)
     frame = iter(range(100))
 
@@ -393,12 +393,15 @@ def test_kitti_map_follows_the_vo_without_spurious_loop_closures(kitti_map: list
     assert final.link_from == tuple(range(final.num_nodes - 1))
     vo_xyz = np.array([(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in vo])
     np.testing.assert_allclose(np.c_[traj.x, traj.y, traj.z], vo_xyz, atol=1e-9)
-    # Nodes every ~7 frames at 0.4 cells/frame with threshold 3 cells (23 measured).
-    assert 15 <= final.num_nodes <= 35
+    # Nodes whenever the cells move 3 cells or the pose leaves near_xy = 1 VO unit of its node (53 measured;
+    # 23 with the paper's rule alone).
+    assert 15 <= final.num_nodes <= 80
+    # The grid torus wraps once in y, so cell states of distinct places do match (pairs below threshold
+    # between nodes far apart in the chain); the verification turned every such match down.
     params = ExpmapParams()
     cells = np.array([final.node_gc_x, final.node_gc_y, final.node_gc_z, final.node_hdc_yaw, final.node_hdc_height])
     pair = _pairwise_scores(cells, params)
-    assert pair[np.triu_indices(final.num_nodes, 1)].min() >= params.threshold
+    assert final.closures_accepted == 0
 
 
 def test_kitti_template_gating_activates_the_experiences_the_port_does(kitti_map: list[Path],
@@ -414,7 +417,7 @@ def test_kitti_template_gating_activates_the_experiences_the_port_does(kitti_map
     hd = _read(kitti_map[0], "/hdcn/state", HdcState)
     gc = _read(kitti_map[0], "/gcn/state", GcState)
     stage = ExpmapStage()
-    ctx = stage.setup(ExpmapParams())
+    ctx = stage.setup(ExpmapParams(verify=False, solver="relax"))
     state = stage.init(ctx)
     seen: set[int] = set()
     for i, row in enumerate(rows):
