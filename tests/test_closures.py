@@ -1,0 +1,207 @@
+"""Verified loop closure and the pose-graph solve: closed forms and a route with planted false matches."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.stage import FrameInputs
+from schemas import Trajectory, VtMatch
+from stages import pose_graph as pg
+from stages.expmap import ExpmapParams, ExpmapStage
+
+# --- the pose graph: closed forms ---------------------------------------------------------------
+
+
+def _chain(n: int, closure_to: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Nodes 0..n on the x axis, links i -> i+1 measuring +1, and closures 0 -> n measuring each value of
+    ``closure_to`` (geometry rows d_xy, d_z, heading, facing; all yaws 0)."""
+    pose = np.zeros((4, n + 1))
+    pose[0] = np.arange(n + 1)
+    lf = np.r_[np.arange(n), np.zeros(len(closure_to), np.int64)]
+    lt = np.r_[np.arange(1, n + 1), np.full(len(closure_to), n)]
+    geom = np.zeros((4, len(lf)))
+    geom[0] = np.r_[np.ones(n), closure_to]
+    closure = np.r_[np.zeros(n, bool), np.ones(len(closure_to), bool)]
+    return pose, lf, lt, geom, closure
+
+
+def test_pose_graph_spreads_a_closure_error_by_least_squares() -> None:
+    """One closure on a straight chain: every odometric step becomes delta = (w_o + w_c m) / (w_o + w_c n),
+    the minimiser of n w_o (delta - 1)^2 + w_c (n delta - m)^2, with the weights of the noise model."""
+    n, m = 20, 18.0
+    noise = pg.LinkNoise(kernel=0.0)
+    pose, lf, lt, geom, closure = _chain(n, [m])
+    x, _w, _it = pg.optimise(pose, lf, lt, geom, closure, noise)
+    w_o = 1.0 / (noise.xy_per_sqrt_unit ** 2 * (1.0 + noise.floor_units))
+    w_c = 1.0 / (noise.xy_per_sqrt_unit ** 2 * (m + noise.floor_units) + noise.closure_xy ** 2)
+    delta = (w_o + w_c * m) / (w_o + w_c * n)
+    np.testing.assert_allclose(x[0], delta * np.arange(n + 1), atol=1e-9)
+    np.testing.assert_allclose(x[1:], 0.0, atol=1e-9)
+    np.testing.assert_array_equal(pose[0], np.arange(n + 1))  # the input is not modified
+
+
+def test_pose_graph_closes_a_square_loop_exactly_without_noise_in_between() -> None:
+    """A square whose odometry turns 90 degrees + 0.05 rad at each corner, closed by node 4 = node 0: the yaw
+    residuals round the loop must sum to minus the loop's yaw inconsistency (4 x 0.05 rad), each smaller
+    than one corner's error, and the loop returns to its start."""
+    n = 4
+    yaw_err = 0.05
+    pose = np.zeros((4, n + 1))
+    geom = np.zeros((4, n + 1))
+    for i in range(n):
+        geom[:, i] = (10.0, 0.0, 0.0, math.pi / 2 + yaw_err)
+        a = pose[3, i]
+        pose[:, i + 1] = (pose[0, i] + 10 * math.cos(a), pose[1, i] + 10 * math.sin(a), 0.0, a + geom[3, i])
+    geom[:, n] = 0.0  # closure n -> 0: same place, same yaw (mod 2 pi)
+    lf, lt = np.r_[np.arange(n), n], np.r_[np.arange(1, n + 1), 0]
+    closure = np.r_[np.zeros(n, bool), True]
+    noise = pg.LinkNoise(kernel=0.0, yaw_per_sqrt_rad=0.0)
+    x, _w, _it = pg.optimise(pose, lf, lt, geom, closure, noise, iterations=50, tol=1e-12)
+    r = pg.residuals(x, lf, lt, pg.measurements(geom))
+    assert float(np.sum(r[3])) == pytest.approx(-n * yaw_err, abs=1e-9)
+    assert np.all(np.abs(r[3, :n]) < yaw_err)
+    # The closed loop has returned near its start (the VO's end was 5.3 units off).
+    assert np.hypot(x[0, n] - x[0, 0], x[1, n] - x[1, 0]) < 0.3 < 1.0 < np.hypot(pose[0, n], pose[1, n])
+
+
+def test_cauchy_kernel_rejects_an_outlier_closure() -> None:
+    """A second closure 42 units off: least squares is dragged, the kernel keeps the true closure's answer
+    and gives the outlier a near-zero weight."""
+    n = 20
+    good = pg.optimise(*_chain(n, [18.0]), pg.LinkNoise(kernel=0.0))[0]
+    dragged = pg.optimise(*_chain(n, [18.0, 60.0]), pg.LinkNoise(kernel=0.0))[0]
+    robust, weights, _it = pg.optimise(*_chain(n, [18.0, 60.0]), pg.LinkNoise(kernel=3.0), iterations=30)
+    assert abs(dragged[0, n] - good[0, n]) > 5.0
+    assert abs(robust[0, n] - good[0, n]) < 0.5
+    assert weights[-1] < 0.01 and weights[-1] < 0.05 * weights[-2]
+
+
+# --- a route with known revisits and planted false template matches -----------------------------
+
+
+def _route(plants: dict[int, int]) -> tuple[np.ndarray, np.ndarray, list[FrameInputs]]:
+    """The 20 x 20 square of tests/test_expmap.py driven 1.2 times, cells decoding the true pose, a yaw bias
+    of 0.002 rad/frame, and a template per metre of the lap (so the second pass re-enters the first lap's
+    templates). ``plants`` replaces the template of frame k by that of the place at lap position
+    ``plants[k]`` metres. Returns the truth (x, y, yaw), the lap position per frame and the inputs."""
+    from tests.test_expmap import _inputs
+
+    v, turn = 0.4, 15
+    moves: list[tuple[float, float]] = []
+    for k, length in enumerate((10.0, 20.0, 20.0, 20.0, 26.0)):
+        moves += [(v, 0.0)] * int(round(length / v))
+        if k < 4:
+            moves += [(0.0, math.pi / 2 / turn)] * turn
+    x = y = yaw = s = 0.0
+    truth, lap_s, frames, seen = [], [], [], set()
+    for i, (dv, dyaw) in enumerate(moves):
+        yaw += dyaw
+        x += dv * math.cos(yaw)
+        y += dv * math.sin(yaw)
+        s += dv
+        place = (s % 80.0) if i not in plants else plants[i]
+        t = 1 + int(place // 1.0)
+        vt = VtMatch(i, i, template_id=t, created=t not in seen)
+        seen.add(t)
+        truth.append((x, y, yaw))
+        lap_s.append(s)
+        frames.append(_inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0), trans_v=dv,
+                              yaw_rot=dyaw + 0.002, vt=vt))
+    return np.array(truth), np.array(lap_s), frames
+
+
+def _lap_frame(lap_s: np.ndarray, s: float) -> int:
+    return int(np.searchsorted(lap_s, s))
+
+
+def _plants(lap_s: np.ndarray) -> dict[int, int]:
+    """Single-frame false matches, and two runs of consecutive false templates (SeqSLAM's case): one from
+    the side before (90 degrees off), one from 12 m back on the same side (the heading agrees)."""
+    out = {_lap_frame(lap_s, 35.0): 8, _lap_frame(lap_s, 45.5): 20, _lap_frame(lap_s, 58.0): 33}
+    for s in np.arange(60.0, 63.0, 0.4):
+        out[_lap_frame(lap_s, float(s))] = int(s - 15.0)
+    for s in np.arange(66.0, 69.0, 0.4):
+        out[_lap_frame(lap_s, float(s))] = int(s - 12.0)
+    return out
+
+
+def _run(frames: list[FrameInputs], **params: object) -> tuple[object, Trajectory]:
+    stage = ExpmapStage()
+    ctx = stage.setup(ExpmapParams(**params))  # type: ignore[arg-type]
+    state = stage.init(ctx)
+    for f in frames:
+        state, _out = stage.step(ctx, state, f)
+    out = stage.finish(ctx, state)
+    return state, out["/expmap/trajectory"]  # type: ignore[return-value]
+
+
+def _long_links(state: object, truth: np.ndarray, gap: int = 30) -> list[tuple[int, int, float]]:
+    """(from frame, to frame, true distance) of every link joining nodes made more than ``gap`` frames apart."""
+    g = state.graph  # type: ignore[attr-defined]
+    k = g.num_links
+    fa, fb = g.frame[g.link_from[:k]], g.frame[g.link_to[:k]]
+    out = []
+    for a, b in zip(fa.tolist(), fb.tolist(), strict=True):
+        if abs(a - b) > gap:
+            out.append((a, b, float(np.hypot(*(truth[a, :2] - truth[b, :2])))))
+    return out
+
+
+def test_verified_map_rejects_every_planted_match_and_keeps_the_true_ones() -> None:
+    truth, lap_s, clean = _route({})
+    plants = _plants(lap_s)
+    _t, _s, frames = _route(plants)
+    state, traj = _run(frames)
+    links = _long_links(state, truth)
+    # The true revisit is found (the second pass starts at lap position 80) and every closure is true.
+    assert state.accepted >= 1 and links  # type: ignore[attr-defined]
+    assert all(d < 2.0 for _a, _b, d in links), links
+    # Each joins the second pass to the first (none joins two first-lap places, as the plants would).
+    assert all(max(a, b) >= _lap_frame(lap_s, 80.0) - 1 for a, b, _d in links), links
+    # Through the whole first lap (plants included) the map stays on nodes it made moments before.
+    end = _lap_frame(lap_s, 80.0)
+    made = state.graph.frame[np.asarray(traj.node_id[:end])]  # type: ignore[attr-defined]
+    assert np.all(made >= np.arange(end) - 30)
+    assert state.rejected >= 3  # type: ignore[attr-defined]
+    # The same route without plants closes the same way.
+    clean_state, _ = _run(clean)
+    assert clean_state.accepted >= 1 and all(d < 2.0 for *_x, d in _long_links(clean_state, truth))
+
+
+def test_the_papers_rule_takes_the_planted_matches() -> None:
+    """The same inputs under NeuroSLAM's template gating (verify=false): the plants become false closures,
+    so the test above can fail."""
+    truth, lap_s, _clean = _route({})
+    _t, _s, frames = _route(_plants(lap_s))
+    state, _traj = _run(frames, verify=False, solver="relax")
+    assert any(d > 5.0 for *_x, d in _long_links(state, truth))
+
+
+@pytest.mark.parametrize("deck", [3.0, -3.0])
+def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
+    """A straight run, a climb of ``deck`` units, and a return over the first run's places one deck up:
+    the templates match (identical decks) but the map never closes across the decks."""
+    from tests.test_expmap import _inputs
+
+    frames, seen, i = [], set(), 0
+    plan = [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # out, templates 1..30
+    plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
+    plan += [(0.4, 0.0, deck / 25, None)] * 25  # ramp: 10 units, new templates
+    plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
+    plan += [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # over the same places, one deck off
+    for dv, dyaw, dz, place in plan:
+        t = 1 + int(place) if place is not None else 100 + i
+        vt = VtMatch(i, i, template_id=t, created=t not in seen)
+        seen.add(t)
+        f = _inputs(i, (i * 0.4 % 36, 0.0, 0.0, 0.0, 0.0), trans_v=dv, yaw_rot=dyaw, vt=vt)
+        f.messages["/vo/odometry"] = type(f.messages["/vo/odometry"])(i, i, trans_v=dv, yaw_rot_v_rad=dyaw,
+                                                                     height_v=dz)
+        frames.append(f)
+        i += 1
+    state, _traj = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0)  # only the height gate can refuse
+    assert state.accepted == 0 and state.rejected >= 1  # type: ignore[attr-defined]
+    flat, _ = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0, height_gate=100.0)
+    assert flat.accepted >= 1  # type: ignore[attr-defined]
