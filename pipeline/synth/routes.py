@@ -416,4 +416,37 @@ def _figure8() -> RouteSpec:
                     "turns of 257 degrees, a crossing, a halt)")
 
 
-ROUTES: dict[str, RouteSpec] = {spec.name: spec for spec in (_carpark(), _corridor(), _figure8())}
+def _carpark_twin() -> RouteSpec:
+    r = 3.0
+    left = Arc(r, 90.0)
+    deck0_loop: list[Piece] = [Line(7.0), left, Line(16.0), left, Line(9.0), left, Line(16.0), left, Line(2.0)]
+    # From (8, 27) heading west on deck 1: the same counter-clockwise loop round the lift core as deck 0's.
+    deck1_loop: list[Piece] = [left, Line(16.0), left, Line(9.0), left, Line(16.0), left, Line(9.0)]
+    pieces: list[Piece] = [
+        *deck0_loop, Line(12.0), Stop(15), Line(18.0),
+        left, Line(16.0), left,  # east ramp up
+        Line(32.0), *deck1_loop, *deck1_loop, Line(8.0),
+        left, Line(16.0), left,  # west ramp down
+        Line(10.0),
+    ]
+    up = len(deck0_loop) + 3
+    down = len(pieces) - 4
+    return RouteSpec(
+        name="carpark-twin", start=(10.0, 5.0, 0.0), pieces=tuple(pieces),
+        ramps=(Ramp(up, up + 2, 3.0), Ramp(down, down + 2, -3.0)),
+        cruise=0.4, overlap_frames=200,
+        description="the carpark with two identical decks: a loop round the lift core on deck 0, the same "
+                    "loop twice on deck 1 straight above it (every view repeats a deck-0 view), down, and "
+                    "deck 0's loop again")
+
+
+def _corridor_twice() -> RouteSpec:
+    base = _corridor()
+    return RouteSpec(
+        name="corridor-twice", start=base.start, pieces=base.pieces + base.pieces, eye_height=base.eye_height,
+        cruise=base.cruise, max_yaw_deg=base.max_yaw_deg, accel=base.accel, overlap_frames=base.overlap_frames,
+        description="the corridor ring (a door every 4 m: repeated segments) walked twice round and on")
+
+
+ROUTES: dict[str, RouteSpec] = {spec.name: spec for spec in (_carpark(), _corridor(), _figure8(), _carpark_twin(),
+                                                              _corridor_twice())}

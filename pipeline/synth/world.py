@@ -12,6 +12,8 @@ Coordinates: metres, x east, y north, z up.
 
 from __future__ import annotations
 
+import dataclasses
+
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -441,6 +443,9 @@ class _Plan:
     ceiling_fn: Callable[[np.random.Generator, _PlaneGrid, int], np.ndarray]
     contrast: float
     """Gray levels are squeezed towards mid-gray by this factor (see ``build_world``)."""
+    twin_decks: bool = False
+    """Every deck looks exactly like deck 0 (walls, floor, ceiling): a place on one deck is only told
+    from the same place on another by its height (the aliasing case loop closure must refuse)."""
 
 
 def _box(x0: float, y0: float, x1: float, y1: float, views: tuple[str, ...], style: str,
@@ -500,8 +505,34 @@ def _figure8_plan() -> _Plan:
                  floor_fn=_hall_floor, ceiling_fn=_hall_ceiling, contrast=0.17)
 
 
+def _carpark_twin_plan() -> _Plan:
+    return dataclasses.replace(_carpark_plan(), name="carpark-twin", twin_decks=True)
+
+
+def _corridor_twice_plan() -> _Plan:
+    return dataclasses.replace(_corridor_plan(), name="corridor-twice")
+
+
 PLANS: dict[str, Callable[[], _Plan]] = {"carpark": _carpark_plan, "corridor": _corridor_plan,
-                                         "figure8": _figure8_plan}
+                                         "figure8": _figure8_plan, "carpark-twin": _carpark_twin_plan,
+                                         "corridor-twice": _corridor_twice_plan}
+
+
+def _twin_decks(plan: _Plan, atlas: np.ndarray, z: np.ndarray, col0: np.ndarray, cols: np.ndarray) -> None:
+    """Give every deck above deck 0 deck 0's wall texture, in place: the band of rows from just below deck
+    0's floor to just above its ceiling is copied up by each deck's height (a whole number of texels),
+    for shared walls into their own columns, for a deck's own walls from the deck-0 wall on the same line."""
+    base = plan.floors[0]
+    src = np.flatnonzero((z >= base - 0.2) & (z < base + plan.ceiling + 0.2))
+    for deck, floor in enumerate(plan.floors[1:], start=1):
+        shift = int(round((floor - base) / WALL_TEXEL))
+        for j, w in enumerate(plan.walls):
+            if w.floor == 0:
+                continue
+            i = j if w.floor is None else next(k for k, v in enumerate(plan.walls)
+                                               if v.floor == 0 and v.a == w.a and v.b == w.b)
+            block = atlas[src, col0[i]:col0[i] + cols[i]].copy()
+            atlas[src + shift, col0[j]:col0[j] + cols[j]] = block
 
 
 @dataclass(frozen=True)
@@ -561,6 +592,8 @@ def build_world(name: str, seed: int) -> World:
         rng = np.random.default_rng(rng_seq)
         decks = floors if w.floor is None else floors[w.floor:w.floor + 1]
         atlas[:, col0[i]:col0[i] + cols[i]] = STYLES[w.style](rng, z, int(cols[i]), decks, plan.ceiling)
+    if plan.twin_decks:
+        _twin_decks(plan, atlas, z, col0, cols)
     wall_levels = tx.mip_chain(_tone(atlas, plan.contrast))
 
     # Plane textures: a floor and a ceiling per deck over the plan's bounds.
@@ -572,9 +605,12 @@ def build_world(name: str, seed: int) -> World:
     wall_off = np.cumsum([0] + [p.size for p in parts[:-1]]).astype(np.int64)
     offsets = np.zeros((len(plan.floors), 2, tx.MIP_LEVELS), dtype=np.int64)
     pos = sum(p.size for p in parts)
-    for deck, seq in enumerate(plane_seq.spawn(len(plan.floors))):
-        frng, crng = (np.random.default_rng(s) for s in seq.spawn(2))
-        for kind, tex in enumerate((plan.floor_fn(frng, grid, deck), plan.ceiling_fn(crng, grid, deck))):
+    seqs = plane_seq.spawn(len(plan.floors))
+    deck0 = seqs[0].spawn(2) if plan.twin_decks else None
+    for deck, seq in enumerate(seqs):
+        look = 0 if plan.twin_decks else deck  # twin decks: every deck drawn from deck 0's generators
+        frng, crng = (np.random.default_rng(s) for s in (deck0 if deck0 is not None else seq.spawn(2)))
+        for kind, tex in enumerate((plan.floor_fn(frng, grid, look), plan.ceiling_fn(crng, grid, look))):
             for level, t in enumerate(tx.mip_chain(_tone(tex, plan.contrast))):
                 offsets[deck, kind, level] = pos
                 parts.append(t.ravel())
