@@ -1,6 +1,6 @@
 """Speed of the visual templates on KITTI 07 (480x270), single thread, against the NeuroSLAM port.
 
-Usage: python benchmarks/vt_speed.py [--data DIR] [--timing FILE] [--repeat N]
+Usage: python benchmarks/vt_speed.py [--data DIR] [--timing FILE] [--repeat N] [--recall DIR]
 
 The PNG files are decoded into memory once, so neither file-system nor decode time is measured
 (the port's components.vt excludes loading too). Each figure is the best of N repeats, the least
@@ -12,6 +12,12 @@ noisy estimate on a shared machine. Rows:
 * the fixed cost (crop, resize, patch normalisation) and the matching cost per stored template, both as
   ``step`` matches (a float32 screen, then the exact float64 score of the few possible winners) and
   for the exact float64 pass over every template.
+
+* one frame against 1,000 and 10,000 templates with the exact search and with the screened one
+  (``search="screened"``, the default: a descriptor ranking, then the exact score of 32 + 8 templates);
+* with ``--recall DIR`` (a folder of frames, e.g. ``pipeline synth --route carpark``'s): both searches run
+  over the whole sequence and the frames where their decisions differ (template id, created or not) are
+  counted: the screened search's recall loss.
 
 The port's cost at 1,000 templates has no measurement; the spec's model (reference/neuroslam.md
 section b, "Cost": about 25 ms plus 0.28 ms per template) is printed for it.
@@ -50,12 +56,39 @@ def _bank(kernels: vtm.VtKernels, norm: list[np.ndarray], n: int) -> vtm.Templat
     return vtm.TemplateBank(store, n, decay, first, 0, n)
 
 
+def _recall(folder: Path) -> list[tuple[str, str, str]]:
+    """Both searches over a whole sequence: frames whose decision differs, and each run's cost."""
+    import time
+
+    images = [cv2.imdecode(b, cv2.IMREAD_GRAYSCALE) for b in png_blobs(folder)]
+    out: dict[str, list[tuple[int, bool]]] = {}
+    rows = []
+    for search in ("exact", "screened"):
+        k = vtm.build_kernels(vtm.VisualTemplateParams(search=search), images[0].shape)
+        state = vtm.init_state(k)
+        t0 = time.perf_counter()
+        decisions = []
+        for img in images:
+            state, r = vtm.step(k, state, img)
+            decisions.append((r.template_id, r.created))
+        ms = 1e3 * (time.perf_counter() - t0) / len(images)
+        out[search] = decisions
+        rows.append((f"{folder.name}: whole sequence, search={search}, templates 0 -> {state.count}", f"{ms:.2f}",
+                     "ms/frame"))
+    first = next((i for i, (a, b) in enumerate(zip(out["exact"], out["screened"], strict=True)) if a != b), None)
+    same = sum(a == b for a, b in zip(out["exact"], out["screened"], strict=True))
+    rows.append((f"{folder.name}: frames decided as the exact search does (first difference: "
+                 f"{'none' if first is None else first})", f"{same}/{len(images)}", "frames"))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder of 480x270 PNG frames")
     parser.add_argument("--timing", type=Path, default=DEFAULT_TIMING,
                         help="the port's timing.json (components.vt.mean_ms)")
     parser.add_argument("--repeat", type=int, default=5, help="repeats; the best is reported")
+    parser.add_argument("--recall", type=Path, help="folder of frames to compare the two searches on")
     args = parser.parse_args(argv)
     if args.repeat < 1:
         parser.error("--repeat must be >= 1")
@@ -97,6 +130,15 @@ def main(argv: list[str] | None = None) -> int:
     probe = images[n // 2]
     fixed_ms = 1e3 * best_of(lambda: vtm.patch_normalise(params, vtm.preprocess(kernels, probe)), args.repeat, 50)
     rows.append(("fixed: crop, resize 27x48, patch normalisation", f"{fixed_ms:.3f}", "ms/frame"))
+    for size in (1000, 10000):
+        for search in ("exact", "screened"):
+            sp = vtm.VisualTemplateParams(search=search)
+            sk = vtm.build_kernels(sp, images[0].shape)
+            bank = _bank(sk, norm, size)
+            ms = 1e3 * best_of(partial(vtm.step, sk, bank, probe), max(1, args.repeat // (2 if size > 5000 else 1)))
+            rows.append((f"one frame, {size} stored templates, search={search}", f"{ms:.2f}", "ms/frame"))
+    if args.recall is not None:
+        rows += _recall(args.recall)
     for size in (129, 1000):
         bank = _bank(kernels, norm, size)
         inner = max(1, 2000 // size)

@@ -46,6 +46,8 @@ __all__ = [
     "preprocess",
     "resize",
     "step",
+    "describe",
+    "screen_candidates",
 ]
 
 # Spec (b) step 2: the all-zero dummy template 0 is never compared; its slot in the list of scores
@@ -62,6 +64,12 @@ _PORT_STD_EPS = 1e-10
 _BLOCK = 64
 _PATCH_STDS = ("sample", "population")
 _PRECISIONS = ("float64", "float32")
+_SEARCHES = ("screened", "exact")
+# The screened search: descriptor bands and frequencies (see ``describe``), and the templates numbered
+# just before and after the previous frame's that are always scored exactly (places come in sequences).
+_BANDS = 3
+_FREQS = 12
+_PRIOR = (-2, 6)
 
 
 def _real(name: str, value: object) -> float:
@@ -148,6 +156,16 @@ class VisualTemplateParams:
     inject_ceiling: float = 30.0
     """The 30 of the injection energy formula above; dimensionless, > 0."""
 
+    search: str = "screened"
+    """``"exact"``: every stored template is scored over every shift (NeuroSLAM's search, cost linear in
+    the number of templates). ``"screened"``: a shift-invariant descriptor of each template (``describe``)
+    ranks the bank with one matrix product, and only the ``screen`` nearest, plus the templates numbered
+    next to the previous frame's, are scored exactly; the winner is the exact winner whenever it is among
+    them (``benchmarks/vt_speed.py`` measures how often it is not)."""
+
+    screen: int = 32
+    """Templates kept by the screened search's descriptor ranking (the exact score decides among them)."""
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "crop_rows", svo._check_range("crop_rows", self.crop_rows))
         object.__setattr__(self, "crop_cols", svo._check_range("crop_cols", self.crop_cols))
@@ -177,6 +195,9 @@ class VisualTemplateParams:
                              f"would otherwise be matched), got {self.match_threshold}")
         if self.inject_ceiling == 0.0:
             raise ValueError("inject_ceiling must be > 0, got 0.0")
+        if self.search not in _SEARCHES:
+            raise ValueError(f"search must be one of {_SEARCHES}, got {self.search!r}")
+        object.__setattr__(self, "screen", _count("screen", self.screen, 1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -229,9 +250,10 @@ class _Store:
     from an older state) copies the store first.
     """
 
-    __slots__ = ("cells", "filled", "l1", "templates", "templates32")
+    __slots__ = ("cells", "desc", "filled", "l1", "templates", "templates32")
 
     def __init__(self, capacity: int, shape: tuple[int, int]) -> None:
+        self.desc = np.zeros((capacity, 2 * _BANDS * _FREQS), dtype=np.float64)  # for the screened search
         self.templates = np.zeros((capacity, *shape), dtype=np.float64)
         self.templates32 = np.zeros((capacity, *shape), dtype=np.float32)  # for best_match's screening
         self.l1 = np.zeros(capacity, dtype=np.float64)  # sum |template|, for best_match's bound
@@ -242,12 +264,13 @@ class _Store:
         self.templates[row] = template
         self.templates32[row] = template
         self.l1[row] = np.abs(template).sum()
+        self.desc[row] = describe(template)
         self.cells[row] = cells
         self.filled = row + 1
 
     def copy(self, rows: int, capacity: int) -> _Store:
         new = _Store(capacity, self.templates.shape[1:])  # type: ignore[arg-type]
-        for name in ("templates", "templates32", "l1", "cells"):
+        for name in ("templates", "templates32", "l1", "desc", "cells"):
             getattr(new, name)[:rows] = getattr(self, name)[:rows]
         new.filled = rows
         return new
@@ -558,6 +581,29 @@ def best_match(kernels: VtKernels, current: np.ndarray, templates: np.ndarray, t
     return int(candidates[i]), float(scores[i]), int(index[i])
 
 
+def describe(image: np.ndarray) -> np.ndarray:
+    """A shift-tolerant descriptor of a normalised template for the screened search: the image in
+    ``_BANDS`` horizontal bands, each band's mean column profile of the signed and of the absolute values,
+    and of each profile the magnitudes of its first ``_FREQS`` Fourier coefficients (a column shift, the
+    template comparison's main freedom, changes a Fourier magnitude only through the profile's ends)."""
+    rows = image.shape[0] // _BANDS
+    bands = image[: rows * _BANDS].reshape(_BANDS, rows, image.shape[1])
+    prof = np.concatenate([bands.mean(axis=1), np.abs(bands).mean(axis=1)])
+    return np.abs(np.fft.rfft(prof, axis=1))[:, :_FREQS].ravel()
+
+
+def screen_candidates(desc: np.ndarray, query: np.ndarray, keep: int, prev_id: int) -> np.ndarray:
+    """Rows of the ``keep`` descriptors nearest ``query`` (squared Euclidean, ties to the lower row),
+    together with the rows of the templates numbered ``_PRIOR`` around ``prev_id``; ascending, unique."""
+    n = desc.shape[0]
+    d = np.einsum("ij,ij->i", desc, desc) - 2.0 * (desc @ query)
+    top = np.argsort(d, kind="stable")[:keep]  # stable: exact ties go to the lower row
+    if prev_id > 0:
+        near = np.arange(prev_id - 1 + _PRIOR[0], prev_id + _PRIOR[1])
+        top = np.concatenate([top, near[(near >= 0) & (near < n)]])
+    return np.unique(top)
+
+
 def injection_energy(params: VisualTemplateParams, decay: float) -> float:
     """NeuroSLAM's injected energy ``E * 1/30 * (30 - exp(1.2 decay))`` (spec (c) step 1, (d) step 1),
     evaluated in the coded order. With the default decays a matched template always has decay 0.5,
@@ -593,7 +639,12 @@ def step(kernels: VtKernels, state: TemplateBank, image: np.ndarray,
         raise ValueError(f"cells must be 5 numbers (gc x, y, z, hdc yaw, height), got shape {stored.shape}")
 
     n = state.count
-    if n:
+    if n and p.search == "screened" and n > p.screen + _PRIOR[1] - _PRIOR[0]:
+        rows = screen_candidates(state.store.desc[:n], describe(current), p.screen, state.prev_id)
+        k, best_score, j = best_match(kernels, current, state.templates[rows], state.store.templates32[rows],
+                                      state.store.l1[rows])
+        k = int(rows[k])
+    elif n:
         k, best_score, j = best_match(kernels, current, state.templates, state.store.templates32[:n],
                                       state.store.l1[:n])
     else:

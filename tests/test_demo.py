@@ -1,5 +1,6 @@
-"""`pipeline demo` on a short carpark route: every output is written, and the experience maps of both
-systems beat raw VO, the learned one no worse than NeuroSLAM's (issue: the newcomer's path)."""
+"""`pipeline demo` on a short carpark route: every output is written, the experience maps of both
+systems beat raw VO with only true loop closures, and without templates (the cells alone) neither map is
+worse than the VO by more than 2 % of the path, the learned one within 2 % of NeuroSLAM's."""
 
 from __future__ import annotations
 
@@ -29,21 +30,36 @@ def test_demo_writes_everything(demo_dir: Path) -> None:
     assert (demo_dir / "trajectories.png").stat().st_size > 20_000
     rows = json.loads((demo_dir / "metrics.json").read_text())
     assert [(r["run"].split()[0], r["trajectory"]) for r in rows] == [
-        ("learned", "vo"), ("learned", "expmap"), ("neuroslam", "vo"), ("neuroslam", "expmap")]
+        ("learned", "vo"), ("learned", "expmap"), ("neuroslam", "vo"), ("neuroslam", "expmap"),
+        ("learned-novt", "vo"), ("learned-novt", "expmap"), ("neuroslam-novt", "vo"), ("neuroslam-novt", "expmap")]
     assert all(r["frames"] == 320 for r in rows)
-    assert (demo_dir / "metrics.md").read_text().count("\n") == 6
+    text = (demo_dir / "metrics.md").read_text()
+    assert text.count("\n") == 14 and "| closures | false | precision | revisit recall |" in text
     from pipeline.viz.readback import rrd_stores
 
     stores = rrd_stores(demo_dir / "demo.rrd")
     assert stores["recording"], "demo.rrd holds no recording"
 
 
-def test_demo_maps_beat_vo_and_learned_matches_neuroslam(demo_dir: Path) -> None:
-    rows = {(r["run"].split()[0], r["trajectory"]): r for r in json.loads((demo_dir / "metrics.json").read_text())}
-    vo = rows[("learned", "vo")]["rmse_m"]
-    learned, neuroslam = rows[("learned", "expmap")], rows[("neuroslam", "expmap")]
-    assert learned["rmse_m"] < vo and neuroslam["rmse_m"] < vo
-    assert learned["rmse_pct"] <= neuroslam["rmse_pct"] + 1e-9
+def test_demo_maps_beat_vo_with_true_closures_and_the_cells_check_holds(demo_dir: Path) -> None:
+    from pipeline.commands.demo import NOVT_MARGIN_PCT, cells_check
+
+    all_rows = json.loads((demo_dir / "metrics.json").read_text())
+    rows = {(r["run"].split()[0], r["trajectory"]): r for r in all_rows}
+    vo = rows[("learned", "vo")]
+    for system in ("learned", "neuroslam"):
+        m = rows[(system, "expmap")]
+        assert m["rmse_m"] < vo["rmse_m"], system
+        assert m["closures"] >= 1 and m["false_closures"] == 0 and m["revisit_recall"] > 0.5, m
+        novt = rows[(f"{system}-novt", "expmap")]
+        assert novt["false_closures"] == 0 and novt["rmse_pct"] <= vo["rmse_pct"] + NOVT_MARGIN_PCT, novt
+    assert rows[("learned-novt", "expmap")]["rmse_pct"] <= rows[("neuroslam-novt", "expmap")]["rmse_pct"] + 2.0
+    check = cells_check(all_rows)
+    assert check.startswith("PASS") and check in (demo_dir / "metrics.md").read_text()
+    # The check can fail: a no-vt map 3 % of the path worse than the VO is refused.
+    worse = [dict(r, rmse_pct=r["rmse_pct"] + 3.0) if r["run"].startswith("learned-novt") and
+             r["trajectory"] == "expmap" else r for r in all_rows]
+    assert cells_check(worse).startswith("FAIL")
 
 
 def test_demo_refuses_to_clobber_an_earlier_demo(demo_dir: Path) -> None:

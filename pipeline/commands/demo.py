@@ -27,6 +27,11 @@ PRESET = "synth-carpark"
 SYSTEMS: dict[str, str] = {"learned": "ann", "neuroslam": "neuroslam"}
 """Demo run name -> backend of both hdcn and gcn."""
 CELL_STAGES = ("vt", "hdcn", "gcn", "expmap")
+NOVT_STAGES = ("hdcn", "gcn", "expmap")
+"""Each system also runs without templates: there the map rests on the cells alone, which is where the
+learned and NeuroSLAM cells differ (the learned-vs-NeuroSLAM check of metrics.md)."""
+NOVT_MARGIN_PCT = 2.0
+"""A map without templates may be worse than the VO by at most this much of the path (percent)."""
 
 
 def _run(parent: Path, out: Path, names: list[str], sets: tuple[str, ...], command: str) -> tuple[str, float, int]:
@@ -95,23 +100,30 @@ def command(output: Path, frames: int | None, seed: int, jobs: int, viz_text: st
     _say(f"[2/5] ingested and ran the visual odometry ({n} frames, {vo_s:.1f} s)")
 
     runs = {name: output / f"{name}.mcap" for name in SYSTEMS}
+    novt = {name: output / f"{name}-novt.mcap" for name in SYSTEMS}
     t0 = time.perf_counter()
     jobs_args = [(vo_rec, runs[name], list(CELL_STAGES), (f"hdcn.backend={b}", f"gcn.backend={b}"), command_line)
                  for name, b in SYSTEMS.items()]
+    jobs_args += [(vo_rec, novt[name], list(NOVT_STAGES), (f"hdcn.backend={b}", f"gcn.backend={b}"), command_line)
+                  for name, b in SYSTEMS.items()]
     if jobs > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             done = list(pool.map(_run, *zip(*jobs_args, strict=True)))
     else:
         done = [_run(*a) for a in jobs_args]
-    walls = ", ".join(f"{name} {wall:.1f} s" for name, (_p, wall, _n) in zip(SYSTEMS, done, strict=True))
-    _say(f"[3/5] ran vt,hdcn,gcn,expmap with the learned cells and with NeuroSLAM's CANNs "
+    walls = ", ".join(f"{name} {wall:.1f} s" for name, (_p, wall, _n) in zip(SYSTEMS, done, strict=False))
+    _say(f"[3/5] ran vt,hdcn,gcn,expmap with the learned cells and with NeuroSLAM's CANNs, and each without vt "
          f"({walls}; {time.perf_counter() - t0:.1f} s wall)")
 
     _say("[4/5] evaluated against the ground truth:")
     metrics, plot = output / "metrics.json", output / "trajectories.png"
     ctx = click.get_current_context()
-    ctx.invoke(evaluate.command, runs=tuple(runs.values()), json_path=metrics, plot_path=plot, force=True)
-    _write_table(output / "metrics.md", json.loads(metrics.read_text()))
+    ctx.invoke(evaluate.command, runs=tuple(runs.values()) + tuple(novt.values()), json_path=metrics,
+               plot_path=plot, force=True)
+    rows = json.loads(metrics.read_text())
+    check = cells_check(rows)
+    _write_table(output / "metrics.md", rows, check)
+    _say(check)
 
     rrd = output / "demo.rrd"
     viz = parse_viz(f"save={rrd}" + (",spawn" if any(t.kind == "spawn" for t in spec.targets) else ""))
@@ -125,18 +137,46 @@ def _listing(folder: Path) -> list[str]:
     return [p.name + ("/" if p.is_dir() else "") for p in folder.iterdir() if not p.name.startswith(".")]
 
 
-def _write_table(path: Path, rows: list[dict[str, Any]]) -> None:
-    """The metrics as a Markdown table (the README's results table is made from it)."""
+def _system(row: dict[str, Any]) -> str:
+    """``learned``, ``neuroslam``, ``learned-novt`` ... from an eval row's run label."""
+    return str(row["run"]).split()[0]
+
+
+def cells_check(rows: list[dict[str, Any]]) -> str:
+    """The learned-vs-NeuroSLAM check, on the runs without templates (the cells alone drive the map there):
+    each system's map is at most ``NOVT_MARGIN_PCT`` % of the path worse than the VO, and the learned
+    map is no worse than NeuroSLAM's by more than that margin. One line, starting PASS or FAIL."""
+    by = {(_system(r), r["trajectory"]): r for r in rows}
+    vo = by[("learned", "vo")]["rmse_pct"]
+    learned, neuro = by[("learned-novt", "expmap")]["rmse_pct"], by[("neuroslam-novt", "expmap")]["rmse_pct"]
+    ok = learned <= vo + NOVT_MARGIN_PCT and neuro <= vo + NOVT_MARGIN_PCT and learned <= neuro + NOVT_MARGIN_PCT
+    return (f"{'PASS' if ok else 'FAIL'} cells check (no vt): learned map {learned:.2f} %, NeuroSLAM map "
+            f"{neuro:.2f} %, VO {vo:.2f} % of the path (each map within {NOVT_MARGIN_PCT:g} % of the VO, "
+            f"learned within {NOVT_MARGIN_PCT:g} % of NeuroSLAM)")
+
+
+def _write_table(path: Path, rows: list[dict[str, Any]], check: str = "") -> None:
+    """The metrics as a Markdown table (the README's results table is made from it), with the closure
+    columns on map rows, then the map-to-VO ratio and the cells check."""
     cols = [("run", "run"), ("trajectory", "trajectory"), ("frames", "frames"), ("time_cost_s", "time (s)"),
             ("path_length_m", "path (m)"), ("mae_m", "MAE (m)"), ("mae_pct", "MAE %"), ("rmse_m", "RMSE (m)"),
             ("rmse_pct", "RMSE %"), ("mte_m", "MTE (m)"), ("mte_pct", "MTE %"), ("ate_rmse_m", "ATE (m)"),
-            ("rpe_rmse_m", "RPE (m)")]
+            ("rpe_rmse_m", "RPE (m)"), ("closures", "closures"), ("false_closures", "false"),
+            ("closure_precision", "precision"), ("revisit_recall", "revisit recall")]
 
     def cell(v: Any) -> str:
+        if v is None:
+            return "--"
         return f"{v:.3f}" if isinstance(v, float) else str(v)
 
     lines = ["| " + " | ".join(h for _k, h in cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(cell(r.get(k, "")) for k, _h in cols) + " |" for r in rows]
+    vo = {_system(r): r["rmse_m"] for r in rows if r["trajectory"] == "vo"}
+    ratios = [f"{_system(r)} {r['rmse_m'] / vo[_system(r)]:.2f}" for r in rows
+              if r["trajectory"] == "expmap" and vo.get(_system(r))]
+    lines += ["", f"Map RMSE / VO RMSE: {', '.join(ratios)}."]
+    if check:
+        lines += ["", check + "."]
     tmp = path.with_name(path.name + ".partial")
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, path)

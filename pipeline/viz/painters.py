@@ -34,6 +34,12 @@ TOPIC_COLORS: dict[str, Color] = {
 }
 RING_COLORS: tuple[Color, ...] = ((145, 30, 180), (240, 50, 230), (0, 130, 200))
 GREY: Color = (150, 150, 150)
+CLOSURE_COLORS: tuple[Color, Color] = ((40, 200, 90), (235, 40, 40))
+"""Loop-closure links of the experience map: kept by the pose-graph solve (green), and down-weighted by
+its robust kernel below ``CLOSURE_REJECTED`` (red, a closure the solve treats as an outlier)."""
+CLOSURE_REJECTED = 0.1
+CLOSURE_GAP = 30
+"""A closure link joins nodes created more than this many frames apart (``pipeline eval --closure-gap``)."""
 ARROW_LENGTH = 2.0
 """3D heading arrows, in scene units (VO units: KITTI 07's 160 frames are ~63 of them, 91 m)."""
 RING_SPACING = 2.6
@@ -354,6 +360,23 @@ class VtPainter(Painter):
                         ((66, 135, 245), (60, 180, 75), (230, 25, 75)))]
 
 
+def closure_segments(m: ExpmapGraph, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The closure links of one graph snapshot as (k, 2, 3) segments between node positions ``pos`` and
+    their (k, 3) colours (``CLOSURE_COLORS``: kept, or rejected by the solve's kernel)."""
+    a = np.asarray(m.link_from, dtype=np.int64)
+    b = np.asarray(m.link_to, dtype=np.int64)
+    k = min(a.size, b.size)
+    a, b = a[:k], b[:k]
+    made = np.asarray(m.node_frame, dtype=np.int64)
+    ok = (a >= 0) & (a < len(pos)) & (b >= 0) & (b < len(pos)) & (len(made) == len(pos))
+    long = np.zeros(k, dtype=bool)
+    long[ok] = np.abs(made[a[ok]] - made[b[ok]]) > CLOSURE_GAP
+    weight = np.asarray(m.link_weight, dtype=np.float64)
+    rejected = weight[:k] < CLOSURE_REJECTED if len(weight) >= k else np.zeros(k, dtype=bool)
+    colours = np.array([CLOSURE_COLORS[int(r)] for r in rejected[long]], dtype=np.uint8).reshape(-1, 3)
+    return np.stack([pos[a[long]], pos[b[long]]], axis=1).reshape(-1, 2, 3), colours
+
+
 class GraphPainter(Painter):
     """pipeline.ExpmapGraph -> nodes as points, links as segments, the current node; each snapshot
     replaces the previous one (latest-at), so the map is seen growing and relaxing."""
@@ -367,6 +390,7 @@ class GraphPainter(Painter):
                  for m in msgs]
         counts = np.array([len(n) for n in nodes])
         strips, link_counts, current, current_rows = [], [], [], []
+        closures, closure_colors, closure_counts = [], [], []
         for i, (m, pos) in enumerate(zip(msgs, nodes, strict=True)):
             a = np.asarray(m.link_from, dtype=np.int64)
             b = np.asarray(m.link_to, dtype=np.int64)
@@ -374,6 +398,10 @@ class GraphPainter(Painter):
             ok = (a[:k] >= 0) & (a[:k] < len(pos)) & (b[:k] >= 0) & (b[:k] < len(pos))
             strips.append(np.stack([pos[a[:k][ok]], pos[b[:k][ok]]], axis=1))
             link_counts.append(int(ok.sum()))
+            seg, col = closure_segments(m, pos)
+            closures.append(seg)
+            closure_colors.append(col)
+            closure_counts.append(len(seg))
             if 0 <= m.current_id < len(pos):
                 current.append(pos[m.current_id])
                 current_rows.append(i)
@@ -385,6 +413,11 @@ class GraphPainter(Painter):
                   rr.LineStrips3D.columns(strips=np.concatenate(strips).reshape(-1, 2, 3))
                   .partition(np.array(link_counts)),
                   static=lambda: rr.LineStrips3D.from_fields(colors=[color], radii=[0.06])),
+            Paint(f"{t}/closures", "world",
+                  rr.LineStrips3D.columns(strips=np.concatenate(closures).reshape(-1, 2, 3),
+                                          colors=np.concatenate(closure_colors).reshape(-1, 3))
+                  .partition(np.array(closure_counts)),
+                  static=lambda: rr.LineStrips3D.from_fields(radii=[0.15])),
             _multi(f"{t}/size", "expmap", np.stack([counts, np.array(link_counts)], axis=1),
                    [self.style.name("nodes"), self.style.name("links")], [color, self.style.color(GREY)]),
         ]
