@@ -1,6 +1,6 @@
 """Per-frame cost of the experience map against its size: the score (eq. 14), relaxation (eq. 17), a whole step.
 
-Usage: python benchmarks/expmap_speed.py [--nodes 1000,20000] [--loops 5] [--repeat 7]
+Usage: python benchmarks/expmap_speed.py [--nodes 1000,20000] [--loops 5] [--repeat 7] [--solve-nodes 20000]
 
 For each size a map is built directly in the arrays (no per-frame history): a random-walk chain of nodes,
 each linked from its predecessor, plus one loop-closure link from every 10th node to a random earlier node
@@ -12,6 +12,13 @@ relaxation has real work. Then one frame is timed, best of ``--repeat``:
 * step: ``ExpmapStage.step`` with inputs that re-match the active node (so the map does not grow):
   dead reckoning, score, relaxation, the pose message (no graph snapshot);
 * snapshot: building one ``/expmap/graph`` message of the whole map (written every ``graph_every`` frames).
+
+Then the final solve on a ``--solve-nodes`` graph with one closure per 20 nodes (20,000 nodes: 1,000
+closures, 5 % of them outliers 20-40 units off), solved by the pose graph (``stages.pose_graph``, scipy
+sparse Gauss-Newton with the Cauchy kernel), by eq. 17's fixed point (``expmap_graph.solve``, the
+``relax`` solver) and, when installed, by GTSAM 4.3 (Pose2 between-factors with a Cauchy noise model,
+Levenberg-Marquardt; z solved apart, as it is independent of x, y and yaw): time, iterations and the
+RMSE of the solved node positions against the graph's true positions.
 """
 
 from __future__ import annotations
@@ -61,7 +68,7 @@ def measure(n: int, loops: int, repeat: int) -> dict[str, float]:
     ctx = stage.setup(ExpmapParams(loops=loops, graph_every=0))
     state = ExpmapState(m.copy(), current=n - 1, rec_frame=np.zeros(1024, np.int64),
                         rec_time=np.zeros(1024, np.int64), rec_node=np.zeros(1024, np.int64),
-                        rec_local=np.zeros((4, 1024)))
+                        rec_local=np.zeros((4, 1024)), node_odometer=np.zeros(n))
     msgs = {"/vo/odometry": VoOdometry(trans_v=0.0),
             "/hdcn/state": HdcState(yaw_cells=float(cells[3]), height_cells=float(cells[4])),
             "/gcn/state": GcState(x_cells=float(cells[0]), y_cells=float(cells[1]), z_cells=float(cells[2]))}
@@ -78,11 +85,105 @@ def measure(n: int, loops: int, repeat: int) -> dict[str, float]:
             "snapshot_ms": t_snap * 1e3}
 
 
+def solve_graph(n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                  np.ndarray, np.ndarray]:
+    """True node poses of a random walk, odometric links with noise and a yaw bias, and a closure from every
+    20th node to a true earlier neighbour (5 % of them planted outliers). Returns (truth, dead-reckoned
+    start, from, to, geometry, closure flags, outlier flags)."""
+    rng = np.random.default_rng(seed)
+    truth = np.zeros((4, n))
+    steps = np.column_stack([rng.uniform(0.5, 1.5, n), np.zeros(n), np.zeros(n), rng.normal(0, 0.15, n)])
+    for i in range(1, n):
+        truth[:, i] = eg.place(truth[:, i - 1], eg.link_geometry(steps[i]))
+    lf, lt, geom, closure, outlier = [], [], [], [], []
+    start = np.zeros((4, n))
+    for i in range(1, n):
+        noisy = steps[i] + [rng.normal(0, 0.03), 0.0, 0.0, 0.004 + rng.normal(0, 0.003)]
+        g = eg.link_geometry(noisy)
+        start[:, i] = eg.place(start[:, i - 1], g)
+        lf.append(i - 1), lt.append(i), geom.append(g), closure.append(False), outlier.append(False)
+    for i in range(40, n, 20):
+        bad = rng.uniform() < 0.05
+        j = int(rng.integers(0, i - 30))
+        rel = truth[:, j] - truth[:, i]
+        if bad:
+            rel = rel + np.r_[rng.uniform(20, 40) * np.array([1.0, 0.0]), 0.0, 0.0]
+        c, s = np.cos(truth[3, i]), np.sin(truth[3, i])
+        local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], 0.0, rel[3]])
+        lf.append(i), lt.append(j), geom.append(eg.link_geometry(local)), closure.append(True), outlier.append(bad)
+    return (truth, start, np.array(lf), np.array(lt), np.array(geom).T, np.array(closure), np.array(outlier))
+
+
+def _rmse(x: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((x[:2] - truth[:2]) ** 2, axis=0))))
+
+
+def _gtsam(start: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray, closure: np.ndarray,
+           noise: object) -> tuple[np.ndarray, int]:
+    import gtsam
+
+    from stages import pose_graph as pg
+
+    meas = pg.measurements(geom)
+    sig = pg.link_sigmas(geom, closure, noise)  # type: ignore[arg-type]
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for i in range(start.shape[1]):
+        values.insert(i, gtsam.Pose2(start[0, i], start[1, i], start[3, i]))
+    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(0, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+    for k in range(len(lf)):
+        base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sig[0, k], sig[1, k], sig[3, k]]))
+        model = (gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(noise.kernel), base)
+                 if closure[k] else base)  # type: ignore[attr-defined]
+        graph.add(gtsam.BetweenFactorPose2(int(lf[k]), int(lt[k]), gtsam.Pose2(meas[0, k], meas[1, k], meas[3, k]),
+                                           model))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(30)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = opt.optimize()
+    out = np.zeros_like(start)
+    for i in range(start.shape[1]):
+        p = result.atPose2(i)
+        out[:, i] = (p.x(), p.y(), 0.0, p.theta())
+    return out, int(opt.iterations())
+
+
+def measure_solve(n: int) -> list[tuple[str, float, int, float]]:
+    """(solver, seconds, iterations, RMSE) of the final solve on ``solve_graph(n)``."""
+    import time
+
+    from stages import pose_graph as pg
+
+    truth, start, lf, lt, geom, closure, _outlier = solve_graph(n)
+    noise = ExpmapParams().noise()
+    rows = [("dead reckoning (no solve)", 0.0, 0, _rmse(start, truth))]
+    t0 = time.perf_counter()
+    x, _w, it = pg.optimise(start, lf, lt, geom, closure, noise, iterations=ExpmapParams().final_iterations)
+    rows.append(("pose graph, scipy sparse Gauss-Newton + Cauchy (default)", time.perf_counter() - t0, it,
+                 _rmse(x, truth)))
+    m = eg.new_map(n)
+    for i in range(n):
+        eg.add_node(m, start[:, i], np.zeros(5), i, 0)
+    for k in range(len(lf)):
+        eg.add_link(m, int(lf[k]), int(lt[k]), geom[:, k], bool(closure[k]))
+    t0 = time.perf_counter()
+    eg.solve(m)
+    rows.append(("eq. 17 fixed point (expmap.solver=relax)", time.perf_counter() - t0, 3, _rmse(m.pose[:, :n], truth)))
+    try:
+        t0 = time.perf_counter()
+        g, it = _gtsam(start, lf, lt, geom, closure, noise)
+        rows.append(("GTSAM 4.3 Pose2 + Cauchy, Levenberg-Marquardt", time.perf_counter() - t0, it, _rmse(g, truth)))
+    except ImportError:
+        rows.append(("GTSAM: not installed (pip install gtsam==4.3.0)", float("nan"), 0, float("nan")))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nodes", default="1000,20000", help="comma-separated map sizes [1000,20000]")
     parser.add_argument("--loops", type=int, default=5, help="relaxation sweeps per frame [5]")
     parser.add_argument("--repeat", type=int, default=7, help="timing repeats, best taken [7]")
+    parser.add_argument("--solve-nodes", type=int, default=20000, help="nodes of the final-solve graph [20000]")
     args = parser.parse_args(argv)
     rows = [measure(int(n), args.loops, args.repeat) for n in args.nodes.split(",")]
     print(f"experience map, per frame ({args.loops} relaxation sweeps, best of {args.repeat})")
@@ -91,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['nodes']:>7d} {r['links']:>7d} {r['score_us']:>9.1f} {r['relax_ms']:>9.3f} "
               f"{r['ns_per_link_sweep']:>14.1f} {r['step_ms']:>8.3f} {r['snapshot_ms']:>12.2f}")
+    solve = measure_solve(args.solve_nodes)
+    print(f"\nfinal solve, {args.solve_nodes} nodes, {args.solve_nodes // 20 - 2} closures (5 % outliers)")
+    print(f"{'solver':<58} {'s':>7} {'iter':>5} {'RMSE':>8}")
+    for name, sec, it, err in solve:
+        print(f"{name:<58} {sec:>7.2f} {it:>5d} {err:>8.3f}")
     return 0
 
 

@@ -211,8 +211,9 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_yaw_deg", "height_gate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "corr_xy", "corr_rate",
-                     "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "closure_xy", "closure_yaw", "kernel"):
+        for name in ("near_xy", "near_yaw_deg", "height_gate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap",
+                     "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn",
+                     "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -278,8 +279,8 @@ class ExpmapState:
     def copy(self) -> ExpmapState:
         return ExpmapState(self.graph.copy(), self.local.copy(), self.current, self.prev_template,
                            self.loop_closures, self.hash_collisions, self.rec_frame.copy(), self.rec_time.copy(),
-                           self.rec_node.copy(), self.rec_local.copy(), self.num_frames, self.travelled, self.turned, self.odometer,
-                           self.node_odometer.copy(), self.seq,
+                           self.rec_node.copy(), self.rec_local.copy(), self.num_frames, self.travelled,
+                           self.turned, self.odometer, self.node_odometer.copy(), self.seq,
                            self.accepted, self.rejected, None if self.weights is None else self.weights.copy())
 
     def record(self, frame: int, t_ns: int) -> None:

@@ -143,7 +143,8 @@ def optimise(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray,
     x0 = x[:, 0].copy()
     weight = np.ones(len(lf))
     done = 0
-    for done in range(1, iterations + 1):
+    for it in range(1, iterations + 1):
+        done = it
         r = residuals(x, lf, lt, meas)
         weight = robust_weights(r * np.sqrt(info), closure, noise.kernel)
         w = info * weight

@@ -186,13 +186,13 @@ def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
     the templates match (identical decks) but the map never closes across the decks."""
     from tests.test_expmap import _inputs
 
-    frames, seen, i = [], set(), 0
+    frames, seen = [], set()
     plan = [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # out, templates 1..30
     plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
     plan += [(0.4, 0.0, deck / 25, None)] * 25  # ramp: 10 units, new templates
     plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
     plan += [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # over the same places, one deck off
-    for dv, dyaw, dz, place in plan:
+    for i, (dv, dyaw, dz, place) in enumerate(plan):
         t = 1 + int(place) if place is not None else 100 + i
         vt = VtMatch(i, i, template_id=t, created=t not in seen)
         seen.add(t)
@@ -200,7 +200,6 @@ def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
         f.messages["/vo/odometry"] = type(f.messages["/vo/odometry"])(i, i, trans_v=dv, yaw_rot_v_rad=dyaw,
                                                                      height_v=dz)
         frames.append(f)
-        i += 1
     state, _traj = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0)  # only the height gate can refuse
     assert state.accepted == 0 and state.rejected >= 1  # type: ignore[attr-defined]
     flat, _ = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0, height_gate=100.0)

@@ -25,7 +25,7 @@ def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_demo_writes_everything(demo_dir: Path) -> None:
     names = {p.name for p in demo_dir.iterdir()}
-    assert {"world", "carpark.mcap", "carpark-vo.mcap", "learned.mcap", "neuroslam.mcap", "demo.rrd",
+    assert {"world", "carpark-twin.mcap", "carpark-twin-vo.mcap", "learned.mcap", "neuroslam.mcap", "demo.rrd",
             "trajectories.png", "metrics.json", "metrics.md"} <= names
     assert (demo_dir / "trajectories.png").stat().st_size > 20_000
     rows = json.loads((demo_dir / "metrics.json").read_text())

@@ -396,11 +396,7 @@ def test_kitti_map_follows_the_vo_without_spurious_loop_closures(kitti_map: list
     # Nodes whenever the cells move 3 cells or the pose leaves near_xy = 1 VO unit of its node (53 measured;
     # 23 with the paper's rule alone).
     assert 15 <= final.num_nodes <= 80
-    # The grid torus wraps once in y, so cell states of distinct places do match (pairs below threshold
-    # between nodes far apart in the chain); the verification turned every such match down.
-    params = ExpmapParams()
-    cells = np.array([final.node_gc_x, final.node_gc_y, final.node_gc_z, final.node_hdc_yaw, final.node_hdc_height])
-    pair = _pairwise_scores(cells, params)
+    # No place matched from far away passed verification.
     assert final.closures_accepted == 0
 
 

@@ -1,6 +1,7 @@
 """``pipeline demo``: the whole system on a synthetic carpark, in one command and about a minute.
 
-Synthesize the carpark route (two decks joined by ramps, loops that revisit places), ingest it, run
+Synthesize the twin-deck carpark (``carpark-twin``: two identical decks joined by ramps, a loop on deck 0,
+the same loop twice on deck 1 straight above it, deck 0's loop again), ingest it, run
 the visual odometry once, then the rest of the system twice from the same odometry, with the learned
 cells and with NeuroSLAM's CANNs (two processes, one per core), evaluate both against the ground truth,
 and write everything a user wants to look at into one folder: the recordings, a side-by-side ``.rrd``,
@@ -22,8 +23,8 @@ import click
 
 from pipeline.errors import PipelineError
 
-ROUTE = "carpark"
-PRESET = "synth-carpark"
+ROUTE = "carpark-twin"
+PRESET = "synth-carpark-twin"
 SYSTEMS: dict[str, str] = {"learned": "ann", "neuroslam": "neuroslam"}
 """Demo run name -> backend of both hdcn and gcn."""
 CELL_STAGES = ("vt", "hdcn", "gcn", "expmap")

@@ -8,7 +8,8 @@ import click
 
 from pipeline.errors import PipelineError
 
-_ROUTES = ("carpark", "corridor", "figure8", "carpark-twin", "corridor-twice")  # pipeline.synth.ROUTE_NAMES, kept literal so --help stays instant
+_ROUTES = ("carpark", "corridor", "figure8", "carpark-twin",
+           "corridor-twice")  # pipeline.synth.ROUTE_NAMES, kept literal so --help stays instant
 
 
 @click.command("synth")

@@ -527,7 +527,7 @@ def _twin_decks(plan: _Plan, atlas: np.ndarray, z: np.ndarray, col0: np.ndarray,
     for deck, floor in enumerate(plan.floors[1:], start=1):
         shift = int(round((floor - base) / WALL_TEXEL))
         for j, w in enumerate(plan.walls):
-            if w.floor == 0:
+            if w.floor is not None and w.floor != deck:
                 continue
             i = j if w.floor is None else next(k for k, v in enumerate(plan.walls)
                                                if v.floor == 0 and v.a == w.a and v.b == w.b)
