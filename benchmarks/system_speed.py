@@ -1,6 +1,9 @@
 """The full system side by side: per-stage cost and frames/s for every backend, with and without vt.
 
-Usage: python benchmarks/system_speed.py [--repeat N] [--images DIR]
+Usage: python benchmarks/system_speed.py [--repeat N] [--images DIR] [--backends ann,cann,neuroslam]
+
+``--images`` may be any folder of frames; its own ``times.txt`` is used when it has one (the demo route:
+``pipeline synth --route carpark-twin -o DIR``), else kitti07's.
 
 Ingests kitti07_f160/image_0_480x270 once, then runs `vo[,vt],hdcn,gcn,expmap` with the `ann`, `cann`
 and `neuroslam` backends through the same runner a `pipeline run` uses (MCAP read, PNG decode, stages,
@@ -43,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--images", type=Path, default=KITTI / "image_0_480x270")
+    parser.add_argument("--backends", default="ann,cann,neuroslam", help="comma-separated backends")
     args = parser.parse_args(argv)
     if not args.images.is_dir():
         print(f"{args.images} is absent (the shared datasets sit beside the repo as ../shared)")
@@ -50,8 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[tuple[str, dict[str, float], float, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "in.mcap"
-        ingest(args.images, rec, IngestOptions(times=KITTI / "times.txt"), command="benchmark")
-        for backend in ("ann", "cann", "neuroslam"):
+        own = args.images / "times.txt"
+        ingest(args.images, rec, IngestOptions(times=own if own.is_file() else KITTI / "times.txt"),
+               command="benchmark")
+        for backend in args.backends.split(","):
             for with_vt in (False, True):
                 best: RunResult | None = None
                 for _ in range(args.repeat):

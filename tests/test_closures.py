@@ -87,14 +87,9 @@ def _route(plants: dict[int, int]) -> tuple[np.ndarray, np.ndarray, list[FrameIn
     of 0.002 rad/frame, and a template per metre of the lap (so the second pass re-enters the first lap's
     templates). ``plants`` replaces the template of frame k by that of the place at lap position
     ``plants[k]`` metres. Returns the truth (x, y, yaw), the lap position per frame and the inputs."""
-    from tests.test_expmap import _inputs
+    from tests.test_expmap import _inputs, square_moves
 
-    v, turn = 0.4, 15
-    moves: list[tuple[float, float]] = []
-    for k, length in enumerate((10.0, 20.0, 20.0, 20.0, 26.0)):
-        moves += [(v, 0.0)] * int(round(length / v))
-        if k < 4:
-            moves += [(0.0, math.pi / 2 / turn)] * turn
+    moves = square_moves()
     x = y = yaw = s = 0.0
     truth, lap_s, frames, seen = [], [], [], set()
     for i, (dv, dyaw) in enumerate(moves):

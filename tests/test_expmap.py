@@ -41,16 +41,23 @@ def _run(frames: list[FrameInputs], **params: object) -> tuple[ExpmapState, dict
     return state, stage.finish(ctx, state)
 
 
-def _square_loop(bias: float = 0.002) -> tuple[np.ndarray, list[FrameInputs]]:
-    """A 20 x 20-cell square driven at 0.4 cells/frame with in-place 90-degree turns, starting mid-side,
-    back through the start and 16 cells on. The VO yaw carries ``bias`` rad/frame; the cells decode the
-    TRUE pose (mod 36), so the start is recognised when it is revisited. Returns truth (x, y, yaw) and inputs."""
+def square_moves() -> list[tuple[float, float]]:
+    """(trans_v, yaw change) per frame of a 20 x 20-cell square at 0.4 cells/frame, with in-place
+    90-degree turns over 15 frames, starting mid-side and driving 16 cells past the start."""
     v, turn = 0.4, 15
     moves: list[tuple[float, float]] = []
     for k, length in enumerate((10.0, 20.0, 20.0, 20.0, 26.0)):
         moves += [(v, 0.0)] * int(round(length / v))
         if k < 4:
             moves += [(0.0, math.pi / 2 / turn)] * turn
+    return moves
+
+
+def _square_loop(bias: float = 0.002) -> tuple[np.ndarray, list[FrameInputs]]:
+    """A 20 x 20-cell square driven at 0.4 cells/frame with in-place 90-degree turns, starting mid-side,
+    back through the start and 16 cells on. The VO yaw carries ``bias`` rad/frame; the cells decode the
+    TRUE pose (mod 36), so the start is recognised when it is revisited. Returns truth (x, y, yaw) and inputs."""
+    moves = square_moves()
     x = y = yaw = 0.0
     truth, frames = [], []
     for i, (dv, dyaw) in enumerate(moves):

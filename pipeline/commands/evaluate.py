@@ -67,39 +67,36 @@ class Row:
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
 
-def _final_graph(rec: Any) -> Any | None:
-    """The last ``/expmap/graph`` message (the final full graph; earlier ones may be partial snapshots)."""
+def _last_message(rec: Any, topic: str, schema: type) -> Any | None:
+    """The last message of ``topic`` decoded as ``schema``, or None when the channel is absent or empty."""
     from pipeline import codec
-    from schemas import ExpmapGraph
 
-    if GRAPH_TOPIC not in rec.channels or not rec.channels[GRAPH_TOPIC].message_count:
+    if topic not in rec.channels or not rec.channels[topic].message_count:
         return None
     last = None
-    for m in rec.messages([GRAPH_TOPIC]):
+    for m in rec.messages([topic]):
         last = m
     try:
-        return codec.from_proto(ExpmapGraph, rec.decoder(GRAPH_TOPIC)(last.data))
+        return codec.from_proto(schema, rec.decoder(topic)(last.data))
     except codec.CodecError as exc:
-        raise PipelineError(f"{rec.path}: {GRAPH_TOPIC} at frame {last.frame}: {exc}") from None
+        raise PipelineError(f"{rec.path}: {topic} at frame {last.frame}: {exc}") from None
+
+
+def _final_graph(rec: Any) -> Any | None:
+    """The last ``/expmap/graph`` message (the final full graph; earlier ones may be partial snapshots)."""
+    from schemas import ExpmapGraph
+
+    return _last_message(rec, GRAPH_TOPIC, ExpmapGraph)
 
 
 def _nodes_at_frames(rec: Any) -> tuple[Any, Any] | None:
     """(frames, active node per frame) from ``/expmap/trajectory``, or None when it is absent."""
     import numpy as np
 
-    from pipeline import codec
     from schemas import Trajectory
 
-    if TRAJECTORY_TOPIC not in rec.channels or not rec.channels[TRAJECTORY_TOPIC].message_count:
-        return None
-    last = None
-    for m in rec.messages([TRAJECTORY_TOPIC]):
-        last = m
-    try:
-        traj = codec.from_proto(Trajectory, rec.decoder(TRAJECTORY_TOPIC)(last.data))
-    except codec.CodecError as exc:
-        raise PipelineError(f"{rec.path}: {TRAJECTORY_TOPIC} at frame {last.frame}: {exc}") from None
-    if len(traj.node_id) != len(traj.frames):
+    traj = _last_message(rec, TRAJECTORY_TOPIC, Trajectory)
+    if traj is None or len(traj.node_id) != len(traj.frames):
         return None
     return np.asarray(traj.frames, dtype=np.int64), np.asarray(traj.node_id, dtype=np.int64)
 
