@@ -34,7 +34,11 @@ MOVED_PER_NODE = 4
 
 _NODE = ("node_x", "node_y", "node_z", "node_yaw", "node_frame", "node_template", "node_gc_x", "node_gc_y",
          "node_gc_z", "node_hdc_yaw", "node_hdc_height")
-_LINK = ("link_from", "link_to", "link_d_xy", "link_d_z", "link_heading", "link_facing")
+_LINK = ("link_from", "link_to", "link_d_xy", "link_d_z", "link_heading", "link_facing", "link_closure")
+# ``link_weight`` (the pose-graph solve's robust weight per link) is empty until the map is first solved
+# and then changes with every solve: a delta carries the new links' weights when the last recorded
+# snapshot had weights for all of its links, else all weights; older links' weights in between are the
+# last recorded (the final snapshot is whole and exact).
 _POSE = ("node_x", "node_y", "node_z", "node_yaw")
 
 
@@ -50,12 +54,14 @@ class GraphDeltaEncoder:
         self.nodes = 0
         self.links = 0
         self.sent = np.zeros((4, 0))
+        self.weighted = 0
 
     def encode(self, g: ExpmapGraph) -> ExpmapGraph:
         pose = _pose(g)
         n, k = pose.shape[1], len(g.link_from)
         if g.final or g.delta or n < self.nodes or k < self.links:
             self.nodes, self.links, self.sent = n, k, pose.copy()
+            self.weighted = len(g.link_weight)
             return g
         n0, k0 = self.nodes, self.links
         change = np.abs(pose[:, :n0] - self.sent[:, :n0])
@@ -71,6 +77,9 @@ class GraphDeltaEncoder:
         self.nodes, self.links = n, k
         fields = {f: tuple(getattr(g, f))[n0:] for f in _NODE}
         fields.update({f: tuple(getattr(g, f))[k0:] for f in _LINK})
+        if len(g.link_weight) == k and self.weighted == k0:
+            fields["link_weight"] = tuple(g.link_weight)[k0:]
+        self.weighted = len(g.link_weight)
         return dataclasses.replace(
             g, **fields, delta=True, base_nodes=n0, base_links=k0, moved_id=tuple(int(i) for i in moved),
             moved_x=tuple(float(v) for v in pose[0, moved]), moved_y=tuple(float(v) for v in pose[1, moved]),
@@ -97,6 +106,9 @@ class GraphReassembler:
                                 f"(a snapshot is missing)")
         fields = {f: (tuple(getattr(prev, f)) if prev is not None else ()) + tuple(getattr(m, f))
                   for f in _NODE + _LINK}
+        old = tuple(prev.link_weight) if prev is not None else ()
+        fields["link_weight"] = (old + tuple(m.link_weight) if len(old) == m.base_links
+                                 and len(m.link_weight) == len(m.link_from) else tuple(m.link_weight))
         if m.moved_id:
             for name, values in zip(_POSE, (m.moved_x, m.moved_y, m.moved_z, m.moved_yaw)):
                 arr = list(fields[name])

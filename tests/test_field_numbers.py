@@ -36,7 +36,8 @@ PINNED: dict[str, tuple[str, ...]] = {
         "node_yaw", "node_frame", "link_from", "link_to", "node_template", "node_gc_x", "node_gc_y",
         "node_gc_z", "node_hdc_yaw", "node_hdc_height", "link_d_xy", "link_d_z", "link_heading",
         "link_facing", "loop_closures", "hash_collisions", "delta", "base_nodes", "base_links", "moved_id",
-        "moved_x", "moved_y", "moved_z", "moved_yaw"
+        "moved_x", "moved_y", "moved_z", "moved_yaw", "link_closure", "link_weight", "closures_accepted",
+        "closures_rejected"
     ),
     "pipeline.Trajectory": ("frame", "timestamp", "frames", "timestamps", "x", "y", "z", "yaw", "node_id"),
 }

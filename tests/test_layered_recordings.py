@@ -164,6 +164,33 @@ def test_delta_encoding_round_trip_is_within_tolerance() -> None:
     assert list(reassemble(stored))[-1] == originals[-1]
 
 
+def test_delta_encoding_keeps_link_flags_and_solve_weights() -> None:
+    """Per-link closure flags always, and the solve's robust weights once the map is first solved (empty
+    before): rebuilt snapshots have one of each per link, new links' values exact, the final exact."""
+    from pipeline.expmap_deltas import GraphDeltaEncoder, reassemble
+    from schemas import ExpmapGraph
+
+    originals = []
+    for step in range(12):
+        n = 2 * step + 2
+        k = n - 1
+        weights = () if step < 4 else tuple(float(0.5 + 0.01 * (i + step)) for i in range(k))
+        originals.append(ExpmapGraph(
+            frame=step, num_nodes=n, num_links=k, final=step == 11, node_x=tuple(float(i) for i in range(n)),
+            node_y=(0.0,) * n, node_z=(0.0,) * n, node_yaw=(0.0,) * n, node_frame=tuple(range(n)),
+            link_from=tuple(range(k)), link_to=tuple(range(1, n)), link_closure=tuple(i % 3 == 0 for i in range(k)),
+            link_weight=weights))
+    enc = GraphDeltaEncoder()
+    stored = [enc.encode(g) for g in originals]
+    assert all(g.delta for g in stored[1:-1])
+    for a, b in zip(reassemble(stored), originals, strict=True):
+        assert a.link_closure == b.link_closure
+        assert len(a.link_weight) == len(b.link_weight)
+        k0 = len(a.link_weight) - 2 if a.frame > 4 else 0
+        assert a.link_weight[k0:] == b.link_weight[k0:]  # the newest links' weights as solved
+    assert list(reassemble(stored))[-1] == originals[-1]
+
+
 def test_old_recordings_read_replay_and_view(tmp_path: Path) -> None:
     """A recording written before layering (self-contained, copied channels) still works."""
     rec = Recording(OLD)
