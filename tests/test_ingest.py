@@ -19,6 +19,8 @@ from pipeline.ingest import IngestOptions, ingest
 from pipeline.recording import Recording
 from schemas import CompressedImage, PoseInFrame
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 def _cli(*args: str) -> tuple[int, str, str]:
     r = CliRunner().invoke(main, list(args))
@@ -234,13 +236,13 @@ def test_frame_numbered_names_are_not_taken_for_seconds(tmp_path: Path) -> None:
 
 def test_unknown_preset_lists_the_presets(tmp_path: Path) -> None:
     write_folder(tmp_path / "i", ["a.png", "b.png"])
+    names = ", ".join(sorted(p.stem for p in (REPO / "configs").glob("*.toml")))
+    assert names.startswith("kitti, neuroslam-qut, synth-carpark")
     _refused(["ingest", str(tmp_path / "i"), "--fps", "1", "--preset", "nope", "-o", str(tmp_path / "o.mcap")],
-             r"unknown preset 'nope' \(presets: kitti, neuroslam-qut, synth-carpark, synth-corridor, synth-figure8, "
-             r"tum; `pipeline presets` describes them; "
+             rf"unknown preset 'nope' \(presets: {names}; `pipeline presets` describes them; "
              r"or give the path of a \.toml file\)", tmp_path / "o.mcap")
     _refused(["ingest", str(tmp_path / "i"), "--fps", "1", "--preset", "mine.toml", "-o", str(tmp_path / "o.mcap")],
-             r"preset file mine\.toml does not exist \(or give a preset name: kitti, neuroslam-qut, synth-carpark, "
-             r"synth-corridor, synth-figure8, tum\)",
+             rf"preset file mine\.toml does not exist \(or give a preset name: {names}\)",
              tmp_path / "o.mcap")
     rec = tmp_path / "r.mcap"
     assert _cli("ingest", str(tmp_path / "i"), "--fps", "1", "-o", str(rec))[0] == 0

@@ -197,8 +197,11 @@ def test_old_recordings_read_replay_and_view(tmp_path: Path) -> None:
     assert not rec.layered and rec.complete and rec.channels["/expmap/graph"].message_count > 2
     out, _e = _ok("inspect", OLD)
     assert "complete" in out.splitlines()[0]
-    out, err = _ok("replay", OLD, "--stage", "gcn", "-o", tmp_path / "r.mcap")
+    # The map's verified closures and pose-graph solve came later; its paper rules reproduce the old map.
+    out, err = _ok("replay", OLD, "--stage", "gcn", "-o", tmp_path / "r.mcap", "--set", "expmap.solver=relax",
+                   "--set", "expmap.verify=false")
     assert "/gcn/state: identical" in out and "/expmap/trajectory: identical" in out, out + err
+    assert "/expmap/pose: identical" in out, out + err
     assert Recording(tmp_path / "r.mcap").layered
     _ok("export", OLD, "--topic", "/expmap/trajectory", "--format", "tum", "-o", tmp_path / "t.tum")
     pytest.importorskip("rerun")
