@@ -13,8 +13,8 @@ relaxation has real work. Then one frame is timed, best of ``--repeat``:
   dead reckoning, score, relaxation, the pose message (no graph snapshot);
 * snapshot: building one ``/expmap/graph`` message of the whole map (written every ``graph_every`` frames).
 
-Then the final solve on a ``--solve-nodes`` graph with one closure per 20 nodes (20,000 nodes: 1,000
-closures, 5 % of them outliers 20-40 units off), solved by the pose graph (``stages.pose_graph``, scipy
+Then the final solve on a ``--solve-nodes`` graph of 1,000-node laps with a closure onto the previous
+lap every 20 nodes (20,000 nodes: 950 closures, 5 % of them planted outliers; ``solve_graph``), solved by the pose graph (``stages.pose_graph``, scipy
 sparse Gauss-Newton with the Cauchy kernel), by eq. 17's fixed point (``expmap_graph.solve``, the
 ``relax`` solver) and, when installed, by GTSAM 4.3 (Pose2 between-factors with a Cauchy noise model,
 Levenberg-Marquardt; z solved apart, as it is independent of x, y and yaw): time, iterations and the
@@ -87,30 +87,37 @@ def measure(n: int, loops: int, repeat: int) -> dict[str, float]:
 
 def solve_graph(n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                   np.ndarray, np.ndarray]:
-    """True node poses of a random walk, odometric links with noise and a yaw bias, and a closure from every
-    20th node to a true earlier neighbour (5 % of them planted outliers). Returns (truth, dead-reckoned
-    start, from, to, geometry, closure flags, outlier flags)."""
+    """A route of laps round a square block (1,000 nodes a lap, 1 unit apart, 90-degree corners), odometric
+    links with 1 % length noise and 0.1 degree yaw noise per step, and from every 20th node of each lap
+    after the first a closure onto the same place one lap earlier; 5 % of the closures are planted
+    outliers onto a place 30-300 nodes away. The solve starts from the truth perturbed by 0.5 units and
+    1 degree per node (the online solves keep the map near its optimum; a dead-reckoned start after 20 laps
+    would be a different problem). Returns (truth, start, from, to, geometry, closure flags, outliers)."""
     rng = np.random.default_rng(seed)
+    lap = 1000 if n >= 4000 else max(n // 4, 40)
+    side = lap // 4
     truth = np.zeros((4, n))
-    steps = np.column_stack([rng.uniform(0.5, 1.5, n), np.zeros(n), np.zeros(n), rng.normal(0, 0.15, n)])
+    steps = np.zeros((n, 4))
+    steps[:, 0] = 1.0
+    steps[np.arange(n) % side == side - 1, 3] = np.pi / 2
     for i in range(1, n):
         truth[:, i] = eg.place(truth[:, i - 1], eg.link_geometry(steps[i]))
     lf, lt, geom, closure, outlier = [], [], [], [], []
-    start = np.zeros((4, n))
     for i in range(1, n):
-        noisy = steps[i] + [rng.normal(0, 0.03), 0.0, 0.0, 0.004 + rng.normal(0, 0.003)]
-        g = eg.link_geometry(noisy)
-        start[:, i] = eg.place(start[:, i - 1], g)
-        lf.append(i - 1), lt.append(i), geom.append(g), closure.append(False), outlier.append(False)
-    for i in range(40, n, 20):
+        noisy = steps[i] * [1.0 + rng.normal(0, 0.01), 1.0, 1.0, 1.0] + [0.0, 0.0, 0.0, rng.normal(0, 0.0017)]
+        lf.append(i - 1), lt.append(i), geom.append(eg.link_geometry(noisy)), closure.append(False)
+        outlier.append(False)
+    for i in range(lap, n, 20):
         bad = rng.uniform() < 0.05
-        j = int(rng.integers(0, i - 30))
+        j = i - lap + (int(rng.integers(30, 300)) * (1 if rng.uniform() < 0.5 else -1) if bad else 0)
+        j = min(max(j, 0), i - 30)
         rel = truth[:, j] - truth[:, i]
-        if bad:
-            rel = rel + np.r_[rng.uniform(20, 40) * np.array([1.0, 0.0]), 0.0, 0.0]
         c, s = np.cos(truth[3, i]), np.sin(truth[3, i])
         local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], 0.0, rel[3]])
+        local += [rng.normal(0, 0.1), rng.normal(0, 0.1), 0.0, rng.normal(0, 0.01)]
         lf.append(i), lt.append(j), geom.append(eg.link_geometry(local)), closure.append(True), outlier.append(bad)
+    start = truth + np.stack([rng.normal(0, 0.5, n), rng.normal(0, 0.5, n), np.zeros(n), rng.normal(0, 0.017, n)])
+    start[:, 0] = truth[:, 0]
     return (truth, start, np.array(lf), np.array(lt), np.array(geom).T, np.array(closure), np.array(outlier))
 
 
@@ -154,13 +161,17 @@ def measure_solve(n: int) -> list[tuple[str, float, int, float]]:
 
     from stages import pose_graph as pg
 
-    truth, start, lf, lt, geom, closure, _outlier = solve_graph(n)
+    truth, start, lf, lt, geom, closure, outlier = solve_graph(n)
     noise = ExpmapParams().noise()
     rows = [("dead reckoning (no solve)", 0.0, 0, _rmse(start, truth))]
     t0 = time.perf_counter()
-    x, _w, it = pg.optimise(start, lf, lt, geom, closure, noise, iterations=ExpmapParams().final_iterations)
+    x, w, it = pg.optimise(start, lf, lt, geom, closure, noise, iterations=ExpmapParams().final_iterations)
     rows.append(("pose graph, scipy sparse Gauss-Newton + Cauchy (default)", time.perf_counter() - t0, it,
                  _rmse(x, truth)))
+    kept = w[closure]
+    rows.append((f"  planted outliers down-weighted below 0.1: {int(np.sum(kept[outlier[closure]] < 0.1))} of "
+                 f"{int(outlier.sum())}; true closures kept above 0.5: {int(np.sum(kept[~outlier[closure]] > 0.5))} "
+                 f"of {int((~outlier[closure]).sum())}", float("nan"), 0, float("nan")))
     m = eg.new_map(n)
     for i in range(n):
         eg.add_node(m, start[:, i], np.zeros(5), i, 0)
@@ -173,6 +184,8 @@ def measure_solve(n: int) -> list[tuple[str, float, int, float]]:
         t0 = time.perf_counter()
         g, it = _gtsam(start, lf, lt, geom, closure, noise)
         rows.append(("GTSAM 4.3 Pose2 + Cauchy, Levenberg-Marquardt", time.perf_counter() - t0, it, _rmse(g, truth)))
+        rows.append((f"  largest node distance, scipy vs GTSAM solution: {np.max(np.hypot(*(g[:2] - x[:2]))):.4f}",
+                     float("nan"), 0, float("nan")))
     except ImportError:
         rows.append(("GTSAM: not installed (pip install gtsam==4.3.0)", float("nan"), 0, float("nan")))
     return rows
@@ -193,10 +206,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['nodes']:>7d} {r['links']:>7d} {r['score_us']:>9.1f} {r['relax_ms']:>9.3f} "
               f"{r['ns_per_link_sweep']:>14.1f} {r['step_ms']:>8.3f} {r['snapshot_ms']:>12.2f}")
     solve = measure_solve(args.solve_nodes)
-    print(f"\nfinal solve, {args.solve_nodes} nodes, {args.solve_nodes // 20 - 2} closures (5 % outliers)")
-    print(f"{'solver':<58} {'s':>7} {'iter':>5} {'RMSE':>8}")
+    print(f"\nfinal solve, {args.solve_nodes} nodes, laps of 1,000 nodes, a closure per 20 nodes (5 % outliers)")
+    print(f"{'solver':<58} {'s':>7} {'iter':>5} {'RMSE vs truth':>14}")
     for name, sec, it, err in solve:
-        print(f"{name:<58} {sec:>7.2f} {it:>5d} {err:>8.3f}")
+        if np.isnan(sec):
+            print(name)
+        else:
+            print(f"{name:<58} {sec:>7.2f} {it:>5d} {err:>14.3f}")
     return 0
 
 

@@ -14,8 +14,9 @@ whose residual is many sigmas out is down-weighted to near zero instead of bendi
 Node 0 is held by a prior, so the solution is unique (the map's frame is the odometry's first pose).
 
 Solver: Gauss-Newton with iteratively reweighted least squares for the kernel; each step solves the
-sparse normal equations ``(J^T W J) dx = -J^T W r`` with scipy's SuperLU (a sparse direct solver, the
-same kind of factorisation GTSAM and g2o use; ``benchmarks/expmap_speed.py`` compares). Vectorised:
+sparse normal equations ``(J^T W J) dx = -J^T W r`` with scipy's SuperLU (a sparse direct solver with
+COLAMD ordering; GTSAM and g2o use sparse Cholesky; ``benchmarks/expmap_speed.py`` compares), halving a
+step that would raise the cost. Vectorised:
 the Jacobian is assembled from arrays over all links at once, no Python loop over nodes or links.
 """
 
@@ -151,9 +152,18 @@ def optimise(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray,
         h, g = _normal_equations(x, lf, lt, r, w, prior=1e6 * float(np.max(info)))
         # Node 0's prior pulls it back to where it started (the residual of the prior is x - x0).
         g[:4] += 1e6 * float(np.max(info)) * (x[:, 0] - x0)
-        step = spsolve(h, -g, permc_spec="MMD_AT_PLUS_A").reshape(n, 4).T
-        x += step
-        x[3] = _wrap(x[3])
+        step = spsolve(h, -g, permc_spec="COLAMD").reshape(n, 4).T
+        # Backtracking: a Gauss-Newton step that raises the (weighted) cost is halved, up to 5 times, so a
+        # start far from the optimum cannot make the solve diverge.
+        cost = float(np.sum(w * r * r))
+        for _ in range(6):
+            trial = x + step
+            trial[3] = _wrap(trial[3])
+            rt = residuals(trial, lf, lt, meas)
+            if float(np.sum(w * rt * rt)) <= cost:
+                break
+            step *= 0.5
+        x = trial
         if float(np.max(np.abs(step))) <= tol:
             break
     r = residuals(x, lf, lt, meas)
