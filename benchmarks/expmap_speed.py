@@ -14,11 +14,12 @@ relaxation has real work. Then one frame is timed, best of ``--repeat``:
 * snapshot: building one ``/expmap/graph`` message of the whole map (written every ``graph_every`` frames).
 
 Then the final solve on a ``--solve-nodes`` graph of 1,000-node laps with a closure onto the previous
-lap every 20 nodes (20,000 nodes: 950 closures, 5 % of them planted outliers; ``solve_graph``), solved by the pose graph (``stages.pose_graph``, scipy
-sparse Gauss-Newton with the Cauchy kernel), by eq. 17's fixed point (``expmap_graph.solve``, the
-``relax`` solver) and, when installed, by GTSAM 4.3 (Pose2 between-factors with a Cauchy noise model,
-Levenberg-Marquardt; z solved apart, as it is independent of x, y and yaw): time, iterations and the
-RMSE of the solved node positions against the graph's true positions.
+lap every 20 nodes (20,000 nodes: 950 closures, 5 % of them planted outliers; ``solve_graph``), solved
+by the pose graph (``stages.pose_graph``, scipy sparse Gauss-Newton with the Cauchy kernel), by eq. 17's
+fixed point (``expmap_graph.solve``, the ``relax`` solver) and, when installed, by GTSAM 4.3 (Pose2
+between-factors with a Cauchy noise model, Levenberg-Marquardt; z is independent of x, y and yaw):
+time, iterations, the solution's RMSE against the true node positions, the kernel weights of the
+planted outliers, and the largest distance between the scipy and GTSAM solutions.
 """
 
 from __future__ import annotations

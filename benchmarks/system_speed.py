@@ -71,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     port = {k: json.loads(p.read_text()) for k, p in PORT.items() if p.is_file()}
 
     cols = ("vo", "vt", "hdcn", "gcn", "expmap")
-    print(f"kitti07_f160, {rows and 160} frames 480x270; ms per frame (best of {args.repeat}); "
+    frames = best.frames if best is not None else 0
+    print(f"{args.images}, {frames} frames; ms per frame (best of {args.repeat}); "
           "PI = hdcn + gcn; total frames/s includes MCAP I/O and PNG decode\n")
     print(f"{'configuration':<24}" + "".join(f"{c:>9}" for c in cols) + f"{'PI':>9}{'frames/s':>10}")
     for label, ms, pi, fps in rows:
