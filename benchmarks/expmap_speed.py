@@ -112,7 +112,8 @@ def solve_graph(n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarr
         bad = rng.uniform() < 0.05
         j = i - lap + (int(rng.integers(30, 300)) * (1 if rng.uniform() < 0.5 else -1) if bad else 0)
         j = min(max(j, 0), i - 30)
-        rel = truth[:, j] - truth[:, i]
+        # A closure claims the pose one lap earlier; an outlier makes the same claim about the wrong node.
+        rel = truth[:, i - lap] - truth[:, i]
         c, s = np.cos(truth[3, i]), np.sin(truth[3, i])
         local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], 0.0, rel[3]])
         local += [rng.normal(0, 0.1), rng.normal(0, 0.1), 0.0, rng.normal(0, 0.01)]
