@@ -235,12 +235,12 @@ def test_frame_numbered_names_are_not_taken_for_seconds(tmp_path: Path) -> None:
 def test_unknown_preset_lists_the_presets(tmp_path: Path) -> None:
     write_folder(tmp_path / "i", ["a.png", "b.png"])
     _refused(["ingest", str(tmp_path / "i"), "--fps", "1", "--preset", "nope", "-o", str(tmp_path / "o.mcap")],
-             r"unknown preset 'nope' \(presets: kitti, neuroslam-qut, synth-carpark, synth-corridor, synth-figure8, "
-             r"tum; `pipeline presets` describes them; "
+             r"unknown preset 'nope' \(presets: kitti, neuroslam-qut, synth-carpark, synth-carpark-twin, "
+             r"synth-corridor, synth-corridor-twice, synth-figure8, tum; `pipeline presets` describes them; "
              r"or give the path of a \.toml file\)", tmp_path / "o.mcap")
     _refused(["ingest", str(tmp_path / "i"), "--fps", "1", "--preset", "mine.toml", "-o", str(tmp_path / "o.mcap")],
              r"preset file mine\.toml does not exist \(or give a preset name: kitti, neuroslam-qut, synth-carpark, "
-             r"synth-corridor, synth-figure8, tum\)",
+             r"synth-carpark-twin, synth-corridor, synth-corridor-twice, synth-figure8, tum\)",
              tmp_path / "o.mcap")
     rec = tmp_path / "r.mcap"
     assert _cli("ingest", str(tmp_path / "i"), "--fps", "1", "-o", str(rec))[0] == 0
