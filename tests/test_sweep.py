@@ -227,8 +227,17 @@ def test_example_spec_parses(tmp_path: Path) -> None:
     (demo / "learned.mcap").write_bytes(b"")
     spec = parse_spec(example_text(), Path("sweep.toml"), base=tmp_path)
     assert spec.recordings == ((demo / "learned.mcap").resolve(),)
-    assert [d.name for d in spec.space] == ["expmap.template_threshold", "expmap.mu_gc", "expmap.mu_hdc"]
+    assert [d.name for d in spec.space] == ["expmap.corr_rate", "expmap.seq_matches", "expmap.kernel"]
     assert (spec.algorithm, spec.trials, spec.objective.metric) == ("optuna", 24, "rmse_m")
+    assert [str(c.metric) for c in spec.constraints] == ["closure_precision"]
+    # Every swept parameter is one the stage has (the example cannot go stale silently).
+    import dataclasses
+
+    from pipeline import registry
+
+    for d in spec.space:
+        stage, param = d.name.split(".", 1)
+        assert param in {f.name for f in dataclasses.fields(registry.get(stage).Params)}, d.name
 
 
 def test_objective_reduces_over_recordings_and_constraints_hold_on_each() -> None:
