@@ -10,7 +10,8 @@ evaluated the same way. Rows:
 
 * trial, expmap.* swept: replays expmap (vo, vt and the cells read as recorded);
 * trial, vt.* swept: replays vt,hdcn,gcn,expmap (vo read as recorded);
-* full run: vo,vt,hdcn,gcn,expmap from ``carpark.mcap``.
+* full run: vo,vt,hdcn,gcn,expmap from the ingested images (the root of the demo run's chain), with the
+  parameters the demo run recorded.
 
 Each is the best of ``--repeat`` (the host is shared) and includes writing the trial's recording and
 evaluating it. Ray's own cost per sweep (start-up, scheduling) is printed by `pipeline sweep` itself.
@@ -32,14 +33,20 @@ def main() -> None:
     ap.add_argument("demo", nargs="?", type=Path, default=REPO / "recordings" / "demo")
     ap.add_argument("--repeat", type=int, default=2)
     args = ap.parse_args()
-    learned, raw = args.demo / "learned.mcap", args.demo / "carpark.mcap"
-    for path in (learned, raw):
-        if not path.is_file():
-            raise SystemExit(f"{path} is absent: run `pipeline demo -o {args.demo}` first")
-    from pipeline.cli import _cv_one_thread, _resolve_params
+    learned = args.demo / "learned.mcap"
+    if not learned.is_file():
+        raise SystemExit(f"{learned} is absent: run `pipeline demo -o {args.demo}` first")
+    from pipeline import config, provenance, registry
+    from pipeline.cli import _cv_one_thread
     from pipeline.recording import Recording
     from pipeline.runner import run_stages
 
+    demo_run = Recording(learned)
+    raw = demo_run.chain()[-1]  # the ingested images
+    recorded = provenance.stage_records(demo_run.metadata)
+    names = ["vo", "vt", "hdcn", "gcn", "expmap"]
+    staged = [(registry.get(n), config.params_from_json(registry.get(n).Params, n, recorded[n]["params"], {}))
+              for n in names]
     _cv_one_thread()
     frames = Recording(learned).channels["/expmap/pose"].message_count
     with tempfile.TemporaryDirectory() as tmp:
@@ -52,8 +59,7 @@ def main() -> None:
         }
 
         def full() -> None:
-            staged = _resolve_params(["vo", "vt", "hdcn", "gcn", "expmap"], "synth-carpark", ())
-            run_stages(Recording(raw), out, staged, command="bench", force=True)
+            run_stages(raw, out, staged, command="bench", force=True)
             eval_metrics(out)
 
         times = {name: best_of(fn, args.repeat) for name, fn in cases.items()}
@@ -61,7 +67,7 @@ def main() -> None:
     full_s = times["full run: vo,vt,hdcn,gcn,expmap from the images"]
     rows = [(name, f"{t:.2f}", "s", f"{full_s / t:.1f}x cheaper than the full run" if t < full_s else "")
             for name, t in times.items()]
-    print_table(f"sweep per-trial cost, demo carpark ({frames} frames), best of {args.repeat}", rows)
+    print_table(f"sweep per-trial cost, the demo ({frames} frames), best of {args.repeat}", rows)
 
 
 if __name__ == "__main__":
