@@ -34,8 +34,10 @@ ProgressFn = Callable[[int], None]
 _SCHEMA_BY_NAME = {cls.PROTO_NAME: cls for cls in ALL_SCHEMAS}
 _PREFETCH = 32
 """Frames the reader thread may run ahead (bounded: memory stays flat on long recordings)."""
-_DECODERS = 2
-"""Image-decoding threads (the machines we target have two cores)."""
+_DECODERS = 1
+"""Image-decoding threads beside the stages. One: on 2 cores a second decoder made `vo` on 1,600 frames
+only 6 % faster (661 vs 622 frames/s end to end) while the stages' own timings grew by 70 % (hdcn + gcn
+0.337 vs 0.194 ms/frame on kitti07_f160: the decoders take the core the stages run on)."""
 
 
 class FrameSink(Protocol):
@@ -143,7 +145,7 @@ class _Reader:
         self.queue: queue.Queue[Any] = queue.Queue(maxsize=_PREFETCH)
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._work, name="pipeline-reader", daemon=True)
-        # Image decoding (OpenCV releases the GIL) on two workers, ahead of the stages, in frame order.
+        # Image decoding (OpenCV releases the GIL) on its own worker, ahead of the stages, in frame order.
         self.pool = ThreadPoolExecutor(max_workers=_DECODERS, thread_name_prefix="pipeline-decode") \
             if self.images else None
 
