@@ -43,14 +43,16 @@ from typing import ClassVar
 import numpy as np
 
 from pipeline.stage import FrameInputs, Port, StageError
+from pipeline.topics import (EXPMAP_GRAPH, EXPMAP_POSE, EXPMAP_TRAJECTORY, GCN_STATE, HDCN_STATE, VO_ODOMETRY,
+                             VT_MATCH)
 from schemas import ExpmapGraph, GcState, HdcState, Pose, PoseInFrame, Quaternion, Trajectory, Vector3, VoOdometry
 from schemas import VtMatch
 from stages import expmap_graph as eg
 from stages import pose_graph as pg
 
-POSE_TOPIC = "/expmap/pose"
-GRAPH_TOPIC = "/expmap/graph"
-TRAJECTORY_TOPIC = "/expmap/trajectory"
+POSE_TOPIC = EXPMAP_POSE
+GRAPH_TOPIC = EXPMAP_GRAPH
+TRAJECTORY_TOPIC = EXPMAP_TRAJECTORY
 MAP_FRAME_ID = "map"
 SOLVERS = ("graph", "relax")
 
@@ -302,10 +304,10 @@ class ExpmapStage:
     name: ClassVar[str] = "expmap"
     VERSION: ClassVar[int] = 1
     Params: ClassVar[type] = ExpmapParams
-    inputs: ClassVar[tuple[Port, ...]] = (Port("/vo/odometry", VoOdometry),
-                                          Port("/hdcn/state", HdcState),
-                                          Port("/gcn/state", GcState),
-                                          Port("/vt/match", VtMatch, optional=True))
+    inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
+                                          Port(HDCN_STATE, HdcState),
+                                          Port(GCN_STATE, GcState),
+                                          Port(VT_MATCH, VtMatch, optional=True))
     outputs: ClassVar[tuple[Port, ...]] = (Port(POSE_TOPIC, PoseInFrame), Port(GRAPH_TOPIC, ExpmapGraph),
                                            Port(TRAJECTORY_TOPIC, Trajectory))
 
@@ -321,10 +323,10 @@ class ExpmapStage:
 
     def step(self, ctx: ExpmapParams, state: ExpmapState, inputs: FrameInputs
              ) -> tuple[ExpmapState, dict[str, object]]:
-        odo: VoOdometry = inputs["/vo/odometry"]
-        hd: HdcState = inputs["/hdcn/state"]
-        gc: GcState = inputs["/gcn/state"]
-        vt: VtMatch | None = inputs.get("/vt/match")
+        odo: VoOdometry = inputs[VO_ODOMETRY]
+        hd: HdcState = inputs[HDCN_STATE]
+        gc: GcState = inputs[GCN_STATE]
+        vt: VtMatch | None = inputs.get(VT_MATCH)
         cells = self._cells(inputs.frame, odo, hd, gc, ctx.cells_per_ring)
         g = state.graph
         eg.dead_reckon(state.local, odo.trans_v, odo.yaw_rot_v_rad, odo.height_v)
@@ -377,9 +379,9 @@ class ExpmapStage:
     @staticmethod
     def _cells(frame: int, odo: VoOdometry, hd: HdcState, gc: GcState, ring: float) -> np.ndarray:
         """(gc x, y, z, hdc yaw, height) in cells, wrapped onto the rings; a non-finite input is an error."""
-        for topic, msg, names in (("/vo/odometry", odo, ("trans_v", "yaw_rot_v_rad", "height_v")),
-                                  ("/hdcn/state", hd, ("yaw_cells", "height_cells")),
-                                  ("/gcn/state", gc, ("x_cells", "y_cells", "z_cells"))):
+        for topic, msg, names in ((VO_ODOMETRY, odo, ("trans_v", "yaw_rot_v_rad", "height_v")),
+                                  (HDCN_STATE, hd, ("yaw_cells", "height_cells")),
+                                  (GCN_STATE, gc, ("x_cells", "y_cells", "z_cells"))):
             for name in names:
                 if not _finite(getattr(msg, name)):
                     raise StageError(f"stage expmap: {topic} at frame {frame} has {name}={getattr(msg, name)!r}")

@@ -29,13 +29,14 @@ from typing import Any, ClassVar
 import numpy as np
 
 from pipeline.stage import FrameInputs, Port, StageError
+from pipeline.topics import GCN_STATE, HDCN_STATE, VO_ODOMETRY, VT_MATCH
 from schemas import GcState, HdcState, VoOdometry, VtMatch
 from stages import learned_cells as lc
 from stages.cann import TeacherParams, limit_blas_threads, ring_encode, wrap_angle
 from stages.cell_data import gcn_activity_scale
 from stages.neuroslam_cells import CELL_RAD, GC_START, GridCells3D
 
-STATE_TOPIC = "/gcn/state"
+STATE_TOPIC = GCN_STATE
 HEADINGS = ("auto", "hdcn", "vo")
 
 
@@ -316,9 +317,9 @@ class GcnStage:
     name: ClassVar[str] = "gcn"
     VERSION: ClassVar[int] = 3
     Params: ClassVar[type] = GcnParams
-    inputs: ClassVar[tuple[Port, ...]] = (Port("/vo/odometry", VoOdometry),
-                                          Port("/hdcn/state", HdcState, optional=True),
-                                          Port("/vt/match", VtMatch, optional=True))
+    inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
+                                          Port(HDCN_STATE, HdcState, optional=True),
+                                          Port(VT_MATCH, VtMatch, optional=True))
     outputs: ClassVar[tuple[Port, ...]] = (Port(STATE_TOPIC, GcState),)
 
     def setup(self, params: GcnParams) -> GcnContext:
@@ -332,10 +333,10 @@ class GcnStage:
 
     def step(self, ctx: GcnContext, state: GcnState, inputs: FrameInputs) -> tuple[GcnState, dict[str, object]]:
         p = ctx.params
-        hd: HdcState | None = inputs.get("/hdcn/state")
+        hd: HdcState | None = inputs.get(HDCN_STATE)
         if p.heading == "hdcn" and hd is None:
             raise StageError(f"stage gcn: gcn.heading=hdcn but there is no /hdcn/state at frame {inputs.frame}")
-        match: VtMatch | None = inputs.get("/vt/match")
+        match: VtMatch | None = inputs.get(VT_MATCH)
         injects = lc.vt_injects(match, p.vt_inject, "gc")
-        new, msg = ctx.backend.step(p, state, inputs, inputs["/vo/odometry"], hd, match if injects else None)
+        new, msg = ctx.backend.step(p, state, inputs, inputs[VO_ODOMETRY], hd, match if injects else None)
         return new, {STATE_TOPIC: msg}

@@ -27,12 +27,13 @@ from typing import Any, ClassVar
 import numpy as np
 
 from pipeline.stage import FrameInputs, Port, StageError
+from pipeline.topics import HDCN_STATE, VO_ODOMETRY, VT_MATCH
 from schemas import HdcState, VoOdometry, VtMatch
 from stages import learned_cells as lc
 from stages.cann import TeacherParams, ring_encode, wrap_angle
 from stages.neuroslam_cells import CELL_RAD, YawHeightHdc
 
-STATE_TOPIC = "/hdcn/state"
+STATE_TOPIC = HDCN_STATE
 
 
 @dataclass(frozen=True)
@@ -258,8 +259,8 @@ class HdcnStage:
     name: ClassVar[str] = "hdcn"
     VERSION: ClassVar[int] = 3
     Params: ClassVar[type] = HdcnParams
-    inputs: ClassVar[tuple[Port, ...]] = (Port("/vo/odometry", VoOdometry),
-                                          Port("/vt/match", VtMatch, optional=True))
+    inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
+                                          Port(VT_MATCH, VtMatch, optional=True))
     outputs: ClassVar[tuple[Port, ...]] = (Port(STATE_TOPIC, HdcState),)
 
     def setup(self, params: HdcnParams) -> HdcnContext:
@@ -273,7 +274,7 @@ class HdcnStage:
 
     def step(self, ctx: HdcnContext, state: HdcnState, inputs: FrameInputs) -> tuple[HdcnState, dict[str, object]]:
         p = ctx.params
-        match: VtMatch | None = inputs.get("/vt/match")
+        match: VtMatch | None = inputs.get(VT_MATCH)
         injects = lc.vt_injects(match, p.vt_inject, "hdc")
-        new, msg = ctx.backend.step(p, state, inputs, inputs["/vo/odometry"], match if injects else None)
+        new, msg = ctx.backend.step(p, state, inputs, inputs[VO_ODOMETRY], match if injects else None)
         return new, {STATE_TOPIC: msg}
