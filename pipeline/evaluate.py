@@ -353,6 +353,12 @@ def _within(xyz_a: np.ndarray, fwd_a: np.ndarray, xyz_b: np.ndarray, fwd_b: np.n
     return close & (np.sum(fwd_a * fwd_b, axis=-1) >= math.cos(math.radians(yaw_deg)))
 
 
+def closure_is_true(xyz_a: np.ndarray, fwd_a: np.ndarray, xyz_b: np.ndarray, fwd_b: np.ndarray) -> np.ndarray:
+    """Definition 6: whether closures whose ends have ground-truth positions ``xyz_*`` and forward axes
+    ``fwd_*`` (rows) join one place: within ``CLOSURE_DIST_M`` and ``CLOSURE_YAW_DEG`` of heading."""
+    return _within(xyz_a, fwd_a, xyz_b, fwd_b, CLOSURE_DIST_M, CLOSURE_YAW_DEG)
+
+
 def revisit_mask(xyz: np.ndarray, fwd: np.ndarray, *, dist: float = REVISIT_DIST_M, yaw_deg: float = REVISIT_YAW_DEG,
                  path_m: float = REVISIT_PATH_M, chunk: int = 1024) -> np.ndarray:
     """Per pose (in time order), whether it is a revisit: within ``dist`` and ``yaw_deg`` of a pose at least
@@ -395,7 +401,7 @@ def score_closures(node_frame: np.ndarray, link_from: np.ndarray, link_to: np.nd
     ia, oka = lookup(fa)
     ib, okb = lookup(fb)
     keep = long & oka & okb
-    true = _within(gx[ia[keep]], fwd[ia[keep]], gx[ib[keep]], fwd[ib[keep]], CLOSURE_DIST_M, CLOSURE_YAW_DEG)
+    true = closure_is_true(gx[ia[keep]], fwd[ia[keep]], gx[ib[keep]], fwd[ib[keep]])
 
     # Revisit recall over the map's frames that have ground truth, in frame order.
     frames = np.asarray(frames, dtype=np.int64)

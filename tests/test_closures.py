@@ -203,15 +203,16 @@ def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
 
 def test_viewer_colours_closures_kept_and_rejected() -> None:
     """Links between nodes made more than 30 frames apart are drawn as closures: green when the solve kept
-    them, red when its kernel weight fell below 0.1; odometric links are not among them."""
+    them, orange and thin when its kernel weight fell below 0.1; odometric links are not among them."""
     from pipeline.viz.painters import CLOSURE_COLORS, closure_segments
     from schemas import ExpmapGraph
 
     pos = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 1.0, 0.0], [0.1, 0.1, 0.0]])
     g = ExpmapGraph(frame=99, num_nodes=4, node_frame=(0, 1, 2, 80), link_from=(0, 1, 2, 3, 3),
                     link_to=(1, 2, 3, 0, 1), link_weight=(1.0, 1.0, 1.0, 0.9, 0.01))
-    seg, colours = closure_segments(g, pos)
+    seg, colours, radii = closure_segments(g, pos)
     np.testing.assert_array_equal(seg, [[pos[2], pos[3]], [pos[3], pos[0]], [pos[3], pos[1]]])
     assert [tuple(c) for c in colours] == [CLOSURE_COLORS[0], CLOSURE_COLORS[0], CLOSURE_COLORS[1]]
+    assert radii[0] == radii[1] > radii[2]
     unsolved = ExpmapGraph(frame=99, num_nodes=4, node_frame=(0, 1, 2, 80), link_from=(3,), link_to=(0,))
     assert [tuple(c) for c in closure_segments(unsolved, pos)[1]] == [CLOSURE_COLORS[0]]

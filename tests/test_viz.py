@@ -323,6 +323,40 @@ def test_view_paints_map_templates_and_neuroslam_activity(tmp_path: Path) -> Non
         "/expmap/graph/nodes", "/expmap/graph/links", "/expmap/trajectory/path", "/expmap/pose/trail"}
 
 
+def test_view_colours_closures_true_and_false_from_ground_truth(tmp_path: Path) -> None:
+    """With ground truth in the recording the viewer colours each closure by eval's rule (within 2 m and
+    30 degrees at the two nodes' creation frames): green true, red false; a closure the solve
+    down-weighted stays thin."""
+    from pipeline.viz.painters import CLOSURE_RADII, TRUTH_COLORS
+
+    rec = tmp_path / "gt.mcap"
+    # Nodes 0..3 made at frames 0, 1, 2, 80. Ground truth: frame 80 is back at frame 0's place, facing
+    # the same way, and 20 m from frame 1's and frame 2's.
+    gt_pos = {0: (0.0, 0.0, 0.0), 1: (0.0, 0.0, 20.0), 2: (20.0, 0.0, 20.0), 80: (0.5, 0.0, 0.3)}
+    with RecordingWriter(rec) as out:
+        out.add_channel("/groundtruth/pose", PoseInFrame)
+        out.add_channel("/expmap/graph", ExpmapGraph)
+        for f in range(81):
+            p = gt_pos.get(f, (float(f), 0.0, 0.0))
+            out.write("/groundtruth/pose", PoseInFrame(T0 + f, "kitti_cam0", Pose(Vector3(*p), Quaternion(0, 0, 0, 1))),
+                      f, T0 + f)
+        out.write("/expmap/graph", ExpmapGraph(
+            80, T0 + 80, current_id=3, num_nodes=4, num_links=5, node_x=(0.0, 1.0, 2.0, 0.1), node_y=(0.0,) * 4,
+            node_z=(0.0,) * 4, node_yaw=(0.0,) * 4, node_frame=(0, 1, 2, 80), link_from=(0, 1, 2, 3, 3),
+            link_to=(1, 2, 3, 0, 1), link_weight=(1.0, 1.0, 1.0, 0.9, 0.01)), 80, T0 + 80)
+    code, _out, err = _cli("view", rec, "--save", tmp_path / "gt.rrd")
+    assert code == 0, err
+    colours = rrd_column(tmp_path / "gt.rrd", "/expmap/graph/closures", "LineStrips3D:colors")
+    radii = rrd_column(tmp_path / "gt.rrd", "/expmap/graph/closures", "LineStrips3D:radii")
+
+    def rgb(packed: int) -> tuple[int, int, int]:
+        return (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
+
+    # Closures 2-3 (20 m apart), 3-0 (0.6 m, same heading) and 3-1 (20 m, and down-weighted).
+    assert [rgb(c) for c in colours[-1][2]] == [TRUTH_COLORS[1], TRUTH_COLORS[0], TRUTH_COLORS[1]]
+    assert np.allclose(radii[-1][2], [CLOSURE_RADII[0], CLOSURE_RADII[0], CLOSURE_RADII[1]])
+
+
 def test_view_refuses_clearly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     code, _out, err = _cli("view", tmp_path / "missing.mcap", "--save", tmp_path / "x.rrd")
     assert code == 1 and err == f"error: {tmp_path / 'missing.mcap'}: no such recording\n"

@@ -21,7 +21,7 @@ from pipeline.errors import PipelineError
 from pipeline.expmap_deltas import GraphReassembler
 from pipeline.recording import Recording
 from pipeline.viz import blueprint
-from pipeline.viz.painters import PAINTERS, Canvas, Style, painter_for, time_kind
+from pipeline.viz.painters import PAINTERS, Canvas, Style, make_painters, time_kind
 from pipeline.viz.stream import Stream
 from schemas import ExpmapGraph
 
@@ -87,12 +87,11 @@ def paint_recordings(paths: list[Path], stream: Stream, warn: Any = None) -> Vie
     messages = 0
     for i, (rec, root) in enumerate(zip(opened, roots, strict=True)):
         style = Style(labels[i] if len(paths) > 1 else "", i)
-        for topic, schema in channels[i].items():
+        for topic, painter in make_painters(channels[i], style).items():
+            schema = channels[i][topic]
             frames, times, data = collected[i][topic]
             if not data:
                 continue
-            painter = painter_for(topic, schema, style)
-            assert painter is not None
             decode = rec.decoder(topic)
             full = GraphReassembler(f"{rec.path}: {topic}").full if schema is ExpmapGraph else None
             f_all, t_all = np.array(frames, dtype=np.int64), np.array(times, dtype=np.int64)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.viz import blueprint
-from pipeline.viz.painters import Canvas, Painter, Style, painter_for, time_kind
+from pipeline.viz.painters import Canvas, Painter, Style, make_painters, time_kind
 from pipeline.viz.spec import VizSpec
 from pipeline.viz.stream import Stream, Warn, open_stream, recording_id
 
@@ -47,10 +47,7 @@ class LiveSink:
             self.stream = None
         if self.stream is None:
             return set()
-        for topic, schema in sorted(channels.items()):
-            painter = painter_for(topic, schema, Style())
-            if painter is not None:
-                self.painters[topic] = painter
+        self.painters = make_painters(channels, Style())
         self._last_send = time.perf_counter()
         return set(self.painters)
 
@@ -99,7 +96,7 @@ class LiveSink:
                 first = min(times[0] for _f, times, _m in self._buffer.values())
                 self.canvas = Canvas(self.stream.rec, time_kind(first))
             grew = False
-            for topic in sorted(self._buffer):
+            for topic in (t for t in self.painters if t in self._buffer):  # ground truth before the map
                 frames, times, msgs = self._buffer[topic]
                 paints = self.painters[topic].paint(np.array(frames), np.array(times), msgs)
                 grew |= self.canvas.draw("", np.array(frames), np.array(times), paints)

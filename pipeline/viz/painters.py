@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from pipeline.evaluate import closure_is_true
+from pipeline.topics import GROUNDTRUTH_POSE
 from schemas import (CompressedImage, ExpmapGraph, GcState, HdcState, PoseInFrame, StageTiming, Trajectory,
                      VoOdometry, VtMatch)
 
@@ -34,9 +36,14 @@ TOPIC_COLORS: dict[str, Color] = {
 }
 RING_COLORS: tuple[Color, ...] = ((145, 30, 180), (240, 50, 230), (0, 130, 200))
 GREY: Color = (150, 150, 150)
-CLOSURE_COLORS: tuple[Color, Color] = ((40, 200, 90), (235, 40, 40))
-"""Loop-closure links of the experience map: kept by the pose-graph solve (green), and down-weighted by
-its robust kernel below ``CLOSURE_REJECTED`` (red, a closure the solve treats as an outlier)."""
+CLOSURE_COLORS: tuple[Color, Color] = ((40, 200, 90), (255, 140, 0))
+"""Loop-closure links of a recording without ground truth: kept by the pose-graph solve (green), and
+down-weighted by its robust kernel below ``CLOSURE_REJECTED`` (orange, an outlier to the solve)."""
+TRUTH_COLORS: tuple[Color, Color] = ((40, 200, 90), (235, 40, 40))
+"""Loop-closure links when the recording has ground truth at both ends: true (green) and false (red), by
+``pipeline eval``'s rule (within 2 m and 30 degrees of heading), the colours of ``eval --plot``."""
+CLOSURE_RADII: tuple[float, float] = (0.15, 0.06)
+"""Line radius of a closure the solve kept, and of one it down-weighted (drawn thin in either palette)."""
 CLOSURE_REJECTED = 0.1
 CLOSURE_GAP = 30
 """A closure link joins nodes created more than this many frames apart (``pipeline eval --closure-gap``)."""
@@ -221,8 +228,12 @@ class PosePainter(Painter):
         super().__init__(topic, style)
         self._last_pos: np.ndarray | None = None
         self._last_yaw: float | None = None
+        self.track: GroundTruthTrack | None = None
+        """Set on the ground-truth painter by ``make_painters``: the poses it paints are also kept here."""
 
     def paint(self, frames: np.ndarray, times: np.ndarray, msgs: Sequence[PoseInFrame]) -> list[Paint]:
+        if self.track is not None:
+            self.track.add(frames, msgs)
         pos = np.array([(m.pose.position.x, m.pose.position.y, m.pose.position.z) for m in msgs], dtype=np.float64)
         q = np.array([(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
                       for m in msgs], dtype=np.float64)
@@ -385,9 +396,49 @@ class VtPainter(Painter):
                         ((66, 135, 245), (60, 180, 75), (230, 25, 75)))]
 
 
-def closure_segments(m: ExpmapGraph, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The closure links of one graph snapshot as (k, 2, 3) segments between node positions ``pos`` and
-    their (k, 3) colours (``CLOSURE_COLORS``: kept, or rejected by the solve's kernel)."""
+class GroundTruthTrack:
+    """Ground-truth positions and forward axes by frame, gathered from the ground-truth pose channel as it
+    is painted, so that the graph painter can tell true closures from false ones (``pipeline eval``'s
+    rule). Distances and the angle between forward axes do not depend on the world frame, so the poses
+    are kept in their own frame; only the body's facing axis comes from ``FRAMES``."""
+
+    def __init__(self) -> None:
+        self._frames: list[np.ndarray] = []
+        self._xyz: list[np.ndarray] = []
+        self._fwd: list[np.ndarray] = []
+        self._index: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def add(self, frames: np.ndarray, msgs: Sequence[PoseInFrame]) -> None:
+        if not len(msgs):
+            return
+        pos = np.array([(m.pose.position.x, m.pose.position.y, m.pose.position.z) for m in msgs], dtype=np.float64)
+        q = np.array([(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
+                      for m in msgs], dtype=np.float64)
+        q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+        self._frames.append(np.asarray(frames, dtype=np.int64))
+        self._xyz.append(pos)
+        self._fwd.append(_rotate(q, FRAMES.get(msgs[0].frame_id, _ODOM)[1]))
+        self._index = None
+
+    def lookup(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(xyz, forward, known) at ``frames``; ``known`` is False where no ground truth was recorded."""
+        frames = np.asarray(frames, dtype=np.int64)
+        if self._index is None:
+            if not self._frames:
+                return np.zeros((len(frames), 3)), np.zeros((len(frames), 3)), np.zeros(len(frames), dtype=bool)
+            f = np.concatenate(self._frames)
+            order = np.argsort(f, kind="stable")
+            self._index = (f[order], np.concatenate(self._xyz)[order], np.concatenate(self._fwd)[order])
+        f, xyz, fwd = self._index
+        i = np.minimum(np.searchsorted(f, frames), len(f) - 1)
+        return xyz[i], fwd[i], f[i] == frames
+
+
+def closure_segments(m: ExpmapGraph, pos: np.ndarray, truth: GroundTruthTrack | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closure links of one graph snapshot as (k, 2, 3) segments between node positions ``pos``, their
+    (k, 3) colours and (k,) radii: ``TRUTH_COLORS`` where ``truth`` knows both ends' ground truth, else
+    ``CLOSURE_COLORS`` (kept or rejected by the solve's kernel); a rejected one is drawn thin."""
     a = np.asarray(m.link_from, dtype=np.int64)
     b = np.asarray(m.link_to, dtype=np.int64)
     k = min(a.size, b.size)
@@ -397,14 +448,25 @@ def closure_segments(m: ExpmapGraph, pos: np.ndarray) -> tuple[np.ndarray, np.nd
     long = np.zeros(k, dtype=bool)
     long[ok] = np.abs(made[a[ok]] - made[b[ok]]) > CLOSURE_GAP
     weight = np.asarray(m.link_weight, dtype=np.float64)
-    rejected = weight[:k] < CLOSURE_REJECTED if len(weight) >= k else np.zeros(k, dtype=bool)
-    colours = np.array([CLOSURE_COLORS[int(r)] for r in rejected[long]], dtype=np.uint8).reshape(-1, 3)
-    return np.stack([pos[a[long]], pos[b[long]]], axis=1).reshape(-1, 2, 3), colours
+    rejected = (weight[:k] < CLOSURE_REJECTED if len(weight) >= k else np.zeros(k, dtype=bool))[long]
+    colours = np.array([CLOSURE_COLORS[int(r)] for r in rejected], dtype=np.uint8).reshape(-1, 3)
+    if truth is not None and long.any():
+        xa, fa, ka = truth.lookup(made[a[long]])
+        xb, fb, kb = truth.lookup(made[b[long]])
+        known = ka & kb
+        true = closure_is_true(xa, fa, xb, fb)
+        colours[known] = np.array([TRUTH_COLORS[0 if t else 1] for t in true[known]], dtype=np.uint8).reshape(-1, 3)
+    radii = np.array([CLOSURE_RADII[int(r)] for r in rejected], dtype=np.float32)
+    return np.stack([pos[a[long]], pos[b[long]]], axis=1).reshape(-1, 2, 3), colours, radii
 
 
 class GraphPainter(Painter):
-    """pipeline.ExpmapGraph -> nodes as points, links as segments, the current node; each snapshot
-    replaces the previous one (latest-at), so the map is seen growing and relaxing."""
+    """pipeline.ExpmapGraph -> nodes as points, links as segments, closures coloured (``closure_segments``),
+    the current node; each snapshot replaces the previous one (latest-at), so the map is seen growing and
+    relaxing."""
+
+    truth: GroundTruthTrack | None = None
+    """Set by ``make_painters`` when the recording has ground truth: closures are then coloured true/false."""
 
     def paint(self, frames: np.ndarray, times: np.ndarray, msgs: Sequence[ExpmapGraph]) -> list[Paint]:
         t = self.topic
@@ -415,7 +477,7 @@ class GraphPainter(Painter):
                  for m in msgs]
         counts = np.array([len(n) for n in nodes])
         strips, link_counts, current, current_rows = [], [], [], []
-        closures, closure_colors, closure_counts = [], [], []
+        closures, closure_colors, closure_radii, closure_counts = [], [], [], []
         for i, (m, pos) in enumerate(zip(msgs, nodes, strict=True)):
             a = np.asarray(m.link_from, dtype=np.int64)
             b = np.asarray(m.link_to, dtype=np.int64)
@@ -423,9 +485,10 @@ class GraphPainter(Painter):
             ok = (a[:k] >= 0) & (a[:k] < len(pos)) & (b[:k] >= 0) & (b[:k] < len(pos))
             strips.append(np.stack([pos[a[:k][ok]], pos[b[:k][ok]]], axis=1))
             link_counts.append(int(ok.sum()))
-            seg, col = closure_segments(m, pos)
+            seg, col, rad = closure_segments(m, pos, self.truth)
             closures.append(seg)
             closure_colors.append(col)
+            closure_radii.append(rad)
             closure_counts.append(len(seg))
             if 0 <= m.current_id < len(pos):
                 current.append(pos[m.current_id])
@@ -440,9 +503,9 @@ class GraphPainter(Painter):
                   static=lambda: rr.LineStrips3D.from_fields(colors=[color], radii=[0.06])),
             Paint(f"{t}/closures", "world",
                   rr.LineStrips3D.columns(strips=np.concatenate(closures).reshape(-1, 2, 3),
-                                          colors=np.concatenate(closure_colors).reshape(-1, 3))
-                  .partition(np.array(closure_counts)),
-                  static=lambda: rr.LineStrips3D.from_fields(radii=[0.15])),
+                                          colors=np.concatenate(closure_colors).reshape(-1, 3),
+                                          radii=np.concatenate(closure_radii))
+                  .partition(np.array(closure_counts))),
             _multi(f"{t}/size", "expmap", np.stack([counts, np.array(link_counts)], axis=1),
                    [self.style.name("nodes"), self.style.name("links")], [color, self.style.color(GREY)]),
         ]
@@ -480,6 +543,20 @@ PAINTERS: dict[type, type[Painter]] = {
 def painter_for(topic: str, schema: type, style: Style) -> Painter | None:
     cls = PAINTERS.get(schema)
     return cls(topic, style) if cls is not None else None
+
+
+def make_painters(channels: dict[str, type], style: Style) -> dict[str, Painter]:
+    """The painters of one recording's channels, in the order they must paint each batch: the ground
+    truth first, so that the map's closures painted after it can be told true or false."""
+    painters = {t: p for t, s in sorted(channels.items()) if (p := painter_for(t, s, style)) is not None}
+    gt = painters.get(GROUNDTRUTH_POSE)
+    if isinstance(gt, PosePainter):
+        gt.track = GroundTruthTrack()
+        for p in painters.values():
+            if isinstance(p, GraphPainter):
+                p.truth = gt.track
+        painters = {GROUNDTRUTH_POSE: gt, **{t: p for t, p in painters.items() if t != GROUNDTRUTH_POSE}}
+    return painters
 
 
 @dataclass
