@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import TumData
 from helpers import channel_payloads, textured, write_folder
 
 from pipeline import codec
@@ -61,30 +62,30 @@ def test_kitti_folder_keeps_bytes_times_and_ground_truth(kitti_rec: Path, kitti_
     assert source["time_source"] == "times file times.txt"
 
 
-def test_tum_numeric_names_and_interpolated_ground_truth(tum_dir: Path, tmp_path: Path) -> None:
+def test_tum_numeric_names_and_interpolated_ground_truth(tum: TumData, tmp_path: Path) -> None:
     out = tmp_path / "tum.mcap"
-    res = ingest(tum_dir / "gray", out, IngestOptions(gt=tum_dir / "groundtruth.txt", gt_format="tum"))
-    assert res.frames == 723 and res.width == 320 and res.height == 240
+    res = ingest(tum.dir / "gray", out, IngestOptions(gt=tum.dir / "groundtruth.txt", gt_format="tum"))
+    assert res.frames == tum.frames and res.width == tum.width and res.height == tum.height
     rec = Recording(out)
     assert rec.metadata["pipeline.source"]["time_source"] == "numeric file names"
-    ref = np.loadtxt(tum_dir / "groundtruth_at_images.txt")
+    ref = np.loadtxt(tum.dir / "groundtruth_at_images.txt")
     msgs = list(rec.messages(["/camera/image"]))
     assert [m.log_time for m in msgs] == [round(t * 1e6) * 1000 for t in ref[:, 0]]
     dec = rec.decoder("/groundtruth/pose")
     got = {m.frame: codec.from_proto(PoseInFrame, dec(m.data)) for m in rec.messages(["/groundtruth/pose"])}
-    assert len(got) == res.gt_frames == 723
-    for i in (0, 300, 722):
+    assert len(got) == res.gt_frames == tum.frames
+    for i in (0, tum.frames // 2, tum.frames - 1):
         p = got[i].pose
         np.testing.assert_allclose([p.position.x, p.position.y, p.position.z], ref[i, 1:4], atol=2e-6)
         q = np.array([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w])
         assert abs(abs(float(q @ ref[i, 4:8])) - 1) < 1e-5
 
 
-def test_tum_times_list_picks_listed_images(tum_dir: Path, tmp_path: Path) -> None:
+def test_tum_times_list_picks_listed_images(tum: TumData, tmp_path: Path) -> None:
     lst = tmp_path / "rgb.txt"
-    lines = (tum_dir / "images.txt").read_text().splitlines()
+    lines = (tum.dir / "images.txt").read_text().splitlines()
     lst.write_text("\n".join(lines[:2] + [ln.replace("gray/", "") for ln in lines[2:12]]) + "\n")
-    res = ingest(tum_dir / "gray", tmp_path / "o.mcap", IngestOptions(times=lst))
+    res = ingest(tum.dir / "gray", tmp_path / "o.mcap", IngestOptions(times=lst))
     assert res.frames == 10
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import TumData
 from helpers import channel_payloads, write_folder
 
 from pipeline import codec, config
@@ -447,15 +448,15 @@ def _tum_heading(q: np.ndarray) -> np.ndarray:
     return np.unwrap(np.arctan2(f[:, 1], f[:, 0]))
 
 
-def test_tum_ground_truth_without_images(tum_dir: Path, tmp_path: Path) -> None:
+def test_tum_ground_truth_without_images(tum: TumData, tmp_path: Path) -> None:
     out = tmp_path / "tum.mcap"
-    code, stdout, err = _cli("ingest", "--odometry", str(tum_dir / "groundtruth.txt"), "--odometry-format", "tum",
+    code, stdout, err = _cli("ingest", "--odometry", str(tum.dir / "groundtruth.txt"), "--odometry-format", "tum",
                              "--odometry-axes", "zup-camera", "-o", str(out))
     assert code == 0, err
-    assert "2742 frames of odometry" in stdout and "(no images)" in stdout
-    gt = np.loadtxt(tum_dir / "groundtruth.txt")
+    assert f"{tum.gt_poses} frames of odometry" in stdout and "(no images)" in stdout
+    gt = np.loadtxt(tum.dir / "groundtruth.txt")
     frames, stamps, trans, dyaw, dz = _odometry(out)
-    assert frames.tolist() == list(range(2742))
+    assert frames.tolist() == list(range(tum.gt_poses))
     assert stamps.tolist() == [round(t * 1e4) * 100_000 for t in gt[:, 0]]
     track = _dead_reckon(trans, dyaw, dz)
     q = gt[:, 4:8] / np.linalg.norm(gt[:, 4:8], axis=1, keepdims=True)
@@ -465,21 +466,21 @@ def test_tum_ground_truth_without_images(tum_dir: Path, tmp_path: Path) -> None:
     assert Recording(out).channels["/vo/odometry"].metadata["axes"] == "zup-camera"
 
 
-def test_tum_ground_truth_at_image_times(tum_dir: Path, tmp_path: Path) -> None:
+def test_tum_ground_truth_at_image_times(tum: TumData, tmp_path: Path) -> None:
     out = tmp_path / "tum.mcap"
-    res = ingest(tum_dir / "gray", out, IngestOptions(odometry=tum_dir / "groundtruth.txt", odometry_format="tum",
-                                                      odometry_axes="zup-camera", gt=tum_dir / "groundtruth.txt",
+    res = ingest(tum.dir / "gray", out, IngestOptions(odometry=tum.dir / "groundtruth.txt", odometry_format="tum",
+                                                      odometry_axes="zup-camera", gt=tum.dir / "groundtruth.txt",
                                                       gt_format="tum"))
-    assert res.frames == res.odometry_frames == res.gt_frames == 723
-    ref = np.loadtxt(tum_dir / "groundtruth_at_images.txt")  # linear position, slerp orientation, 6 digits
+    assert res.frames == res.odometry_frames == res.gt_frames == tum.frames
+    ref = np.loadtxt(tum.dir / "groundtruth_at_images.txt")  # linear position, slerp orientation, 6 digits
     frames, stamps, trans, dyaw, dz = _odometry(out)
-    assert frames.tolist() == list(range(723))
+    assert frames.tolist() == list(range(tum.frames))
     assert stamps.tolist() == [round(t * 1e6) * 1000 for t in ref[:, 0]]
     track = _dead_reckon(trans, dyaw, dz)
     np.testing.assert_allclose(track[:, 2], ref[:, 3] - ref[0, 3], atol=2e-6)
     heading = _tum_heading(ref[:, 4:8] / np.linalg.norm(ref[:, 4:8], axis=1, keepdims=True))
     # Linear heading between 100 Hz poses vs slerp: within 0.03 deg over pans of 125 deg.
     np.testing.assert_allclose(track[:, 3], heading - heading[0], atol=1e-3)
-    assert np.ptp(track[:, 3]) > math.radians(100)
+    assert np.ptp(track[:, 3]) > math.radians(tum.min_pan_deg)
     source = Recording(out).metadata["pipeline.source"]
-    assert source["odometry_frames"] == "723" and source["odometry_format"] == "tum"
+    assert source["odometry_frames"] == str(tum.frames) and source["odometry_format"] == "tum"

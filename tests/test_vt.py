@@ -19,6 +19,7 @@ from schemas import CompressedImage, GcState, HdcState, VtMatch
 from stages import visual_templates as vtm
 from stages.imresize import imresize
 from stages.vt import VtStage
+from conftest import KITTI
 from tests.helpers import channel_payloads, textured
 
 PORT = {"patch_std": "population", "precision": "float32"}
@@ -70,24 +71,29 @@ def test_port_settings_reproduce_the_port_templates(port_run: Path, reference_di
 
 
 def test_matlab_defaults_differ_from_the_port_only_through_the_std(port_run: Path, kitti_rec: Path,
-                                                                    reference_dir: Path, tmp_path: Path) -> None:
+                                                                    kitti_dir: Path, tmp_path: Path) -> None:
     port = _matches(port_run)
     matlab = _run(kitti_rec, tmp_path / "matlab.mcap", {})
     differ = [m.frame for m, p in zip(matlab, port, strict=True)
               if (m.template_id, m.num_templates) != (p.template_id, p.num_templates)]
-    # Frame 13 scores 3.392 with the sample std (a match) and 3.462 with the port's (a new template);
-    # MATLAB creates that template one frame later and the id sequences re-join at frame 20.
-    assert differ == [13, 19]
-    assert matlab[13].score <= 3.4 < port[13].score and not matlab[13].created and port[13].created
-    assert matlab[14].created and not port[14].created
-    assert matlab[-1].num_templates == port[-1].num_templates == 129
-    # While both hold the same templates (frames 1-13), every value of the sample-std image is the
-    # population one times sqrt(24/25), so scores differ by exactly that factor (up to the port's
-    # 1e-10 and its float32 image).
-    for m, p in zip(matlab[1:14], port[1:14], strict=True):
+    assert differ
+    first = differ[0]
+    # While both hold the same templates (frames 1 to the first difference), every value of the
+    # sample-std image is the population one times sqrt(24/25), so scores differ by exactly that factor
+    # (up to the port's 1e-10 and its float32 image) ...
+    for m, p in zip(matlab[1 : first + 1], port[1 : first + 1], strict=True):
         assert p.score / m.score == pytest.approx(math.sqrt(25 / 24), rel=2e-6)
         assert (m.shift_x_px, m.shift_y_px, m.best_template_id) == (p.shift_x_px, p.shift_y_px,
                                                                     p.best_template_id)
+    # ... and they part where that factor carries a score over the threshold: the port's std makes a
+    # new template, the sample std a match.
+    assert matlab[first].score <= 3.4 < port[first].score and port[first].created and not matlab[first].created
+    if kitti_dir == KITTI:
+        # Frame 13 scores 3.392 with the sample std (a match) and 3.462 with the port's (a new template);
+        # MATLAB creates that template one frame later and the id sequences re-join at frame 20.
+        assert differ == [13, 19]
+        assert matlab[14].created and not port[14].created
+        assert matlab[-1].num_templates == port[-1].num_templates == 129
 
 
 def test_runs_are_byte_identical(port_run: Path, kitti_rec: Path, tmp_path: Path) -> None:
