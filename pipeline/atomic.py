@@ -14,7 +14,10 @@ import errno
 import os
 import re
 import secrets
+import shutil
+import tempfile
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -187,6 +190,39 @@ def atomic_output(path: Path, *, force: bool = False, binary: bool = False, chec
         remove_stale_partial(path)
 
 
+@contextmanager
+def atomic_path(path: Path, *, force: bool = False, checked: bool = False) -> Iterator[Path]:
+    """For a library that writes a file by name (torch's ONNX export, zipfile): yields this writer's
+    own temporary path (created empty and exclusively, so no link stands there) to write; it is
+    fsynced and renamed over ``path`` when the block ends, removed on any failure."""
+    path = Path(path)
+    if not checked:
+        check_output(path, force)
+    tmp = TempFile(path)
+    tmp.file.close()
+    try:
+        yield tmp.path
+    except OSError as exc:
+        tmp.discard()
+        raise os_error(path, exc) from None
+    except BaseException:
+        tmp.discard()
+        raise
+    tmp.commit()
+    if force:
+        remove_stale_partial(path)
+
+
+def save_figure(fig: Any, path: Path, **savefig: Any) -> Path:
+    """A matplotlib figure written atomically over ``path`` (a figure is replaced, a link refused);
+    the format is the file name's suffix unless ``format=`` says otherwise."""
+    path = Path(path)
+    savefig.setdefault("format", path.suffix.lower()[1:] or "png")
+    with atomic_output(path, force=True, binary=True) as f:
+        fig.savefig(f, **savefig)
+    return path
+
+
 def write_bytes(path: Path, data: bytes, *, force: bool = False) -> Path:
     with atomic_output(path, force=force, binary=True) as f:
         f.write(data)
@@ -240,3 +276,99 @@ def write_texts(items: list[tuple[Path, str]], *, force: bool = False) -> list[P
         for f, (_p, text) in zip(files, items):
             f.write(text)
     return paths
+
+
+class NewFolder:
+    """A folder that appears under its final name only when every file in it is written: a private
+    temporary folder beside it (unique per writer), each file created exclusively (``O_EXCL |
+    O_NOFOLLOW``) and fsynced on a helper thread (overlapping the caller's own work; fsync releases
+    the GIL), the folder fsynced, then renamed. ``discard`` (and any failure of ``commit``) removes it."""
+
+    def __init__(self, final: Path) -> None:
+        self.final = Path(final)
+        parent = self.final.resolve().parent
+        try:
+            self.path = Path(tempfile.mkdtemp(prefix=f".{self.final.name}.", suffix=".partial", dir=parent))
+        except OSError as exc:
+            raise os_error(self.final, exc) from None
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self.path, 0o777 & ~umask)  # mkdtemp makes it private; the result is an ordinary folder
+        self._sync = ThreadPoolExecutor(1, thread_name_prefix="fsync")
+        self._pending: list[Future[None]] = []
+
+    def write(self, name: str, data: bytes) -> None:
+        target = self.path / name
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+        try:
+            fd = os.open(target, flags, 0o666)
+        except OSError as exc:
+            raise os_error(target, exc) from None
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+        except BaseException as exc:
+            os.close(fd)
+            if isinstance(exc, OSError):
+                raise os_error(target, exc) from None
+            raise
+        self._pending.append(self._sync.submit(_fsync_close, fd))
+        if len(self._pending) > 64:  # bound the open descriptors
+            self._pending.pop(0).result()
+
+    def _drain(self) -> None:
+        pending, self._pending = self._pending, []
+        errors = []
+        for f in pending:
+            try:
+                f.result()
+            except OSError as exc:
+                errors.append(exc)
+        self._sync.shutdown()
+        if errors:
+            raise os_error(self.final, errors[0])
+
+    def commit(self, replace: bool) -> Path:
+        """Rename the finished folder to the final name; with ``replace`` what is there (an existing
+        folder or file, or a link, never followed) is moved aside first and removed after."""
+        try:
+            self._drain()
+            _sync_folder(self.path)
+            old: Path | None = None
+            if self.final.is_symlink() or self.final.exists():
+                if self.final.is_dir() and not self.final.is_symlink() and not any(self.final.iterdir()):
+                    self.final.rmdir()
+                elif not replace:
+                    raise OutputExistsError(f"{self.final} exists; pass --force to replace it")
+                else:
+                    old = self.final.with_name(f".{self.final.name}.{secrets.token_hex(6)}.old")
+                    os.replace(self.final, old)  # a fresh random name: nothing else stands there
+            os.replace(self.path, self.final)
+        except OSError as exc:
+            self.discard()
+            raise os_error(self.final, exc) from None
+        except BaseException:
+            self.discard()
+            raise
+        _sync_folder(self.final.parent)
+        if old is not None:
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                old.unlink(missing_ok=True)
+        return self.final
+
+    def discard(self) -> None:
+        try:
+            self._drain()
+        except PipelineError:
+            pass
+        shutil.rmtree(self.path, ignore_errors=True)
+
+
+def _fsync_close(fd: int) -> None:
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

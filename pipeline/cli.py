@@ -544,7 +544,9 @@ def fidelity(network: str, weights: str | None, teacher: str | None, cells: int 
                        f"(cross-correlation; {r['frames']} frames, turned {r['turned_deg']:.0f} deg); "
                        f"|decoded - input| mean {r['mean_abs_deg']:.3f} deg, max {r['max_abs_deg']:.3f} deg")
     if json_path is not None:
-        json_path.write_text(json.dumps(fid, indent=2) + "\n")
+        from pipeline import atomic
+
+        atomic.write_text(json_path, json.dumps(fid, indent=2) + "\n", force=True)
     if plot_dir is not None:
         from pipeline.fidelity_plots import draw
 
@@ -568,7 +570,10 @@ def export_onnx(network: str, output: Path, weights: Path | None, force: bool) -
         from pipeline import training
     except ImportError as exc:
         raise PipelineError(f"export-onnx needs the train extra: pip install -e '.[train]' ({exc})") from None
-    training.export_onnx(net.weights, output)
+    from pipeline.atomic import atomic_path
+
+    with atomic_path(output, force=force, checked=True) as tmp:
+        training.export_onnx(net.weights, tmp)
     click.echo(f"wrote {output}")
 
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.atomic import save_figure
 from pipeline.errors import PipelineError
 
 WINDOW = 600
@@ -59,7 +60,7 @@ def draw(network: str, keep: list, fid: dict[str, Any], folder: Path) -> list[Pa
     ax[0, 0].legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     out.append(folder / "fig6_decoded.png")
-    fig.savefig(out[-1], dpi=110)
+    save_figure(fig, out[-1], dpi=110)
     plt.close(fig)
 
     errs = np.concatenate([np.degrees(np.abs(np.remainder(np.asarray(n) - np.asarray(r) + np.pi, 2 * np.pi) - np.pi)
@@ -74,7 +75,7 @@ def draw(network: str, keep: list, fid: dict[str, Any], folder: Path) -> list[Pa
                 fontsize=9)
     fig.tight_layout()
     out.append(folder / "fig7_errors.png")
-    fig.savefig(out[-1], dpi=110)
+    save_figure(fig, out[-1], dpi=110)
     plt.close(fig)
 
     for name, activity, label in (("fig8_network_activity.png", act, "network (LSTM output)"),
@@ -93,6 +94,6 @@ def draw(network: str, keep: list, fid: dict[str, Any], folder: Path) -> list[Pa
         a.set_title(f"Fig. {name[3]}: bump activity of the {label} ({title})", fontsize=9)
         fig.tight_layout()
         out.append(folder / name)
-        fig.savefig(out[-1], dpi=110)
+        save_figure(fig, out[-1], dpi=110)
         plt.close(fig)
     return out

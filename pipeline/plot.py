@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import save_figure
 from pipeline.errors import PipelineError
 
 AXIS_NAMES = "xyz"
@@ -96,12 +97,8 @@ def plot_topdown(path: Path, curves: list[Curve], title: str,
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
     try:
-        fig.savefig(tmp, format=path.suffix.lower()[1:])
+        save_figure(fig, path)
     except (OSError, ValueError) as exc:
-        tmp.unlink(missing_ok=True)
         raise PipelineError(f"--plot {path}: cannot write the figure ({exc})") from None
-    tmp.replace(path)
     return AXIS_NAMES[a], AXIS_NAMES[b]

@@ -10,13 +10,13 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pipeline import atomic
 from pipeline.errors import PipelineError
 from pipeline.recording import check_output
 
@@ -102,7 +102,7 @@ def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
         from pipeline import training
     except ImportError as exc:
         raise PipelineError(f"training needs the train extra: pip install -e '.[train]' ({exc})") from None
-    from stages.cellnet import CellNet, save_weights, weights_sha256
+    from stages.cellnet import CellNet, weights_sha256
 
     rng = np.random.default_rng([recipe.seed, 104729])
     spec = SequenceSpec()
@@ -124,10 +124,7 @@ def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
         train_set, val_set, readout, layers=recipe.layers, epochs_input=recipe.epochs_input,
         epochs_lstm=recipe.epochs, epochs_joint=recipe.epochs_joint, seed=recipe.seed, lr=recipe.lr,
         batch_size=recipe.batch_size, label_scale=scale, meta=meta, progress=progress)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial")
-    save_weights(tmp, result.weights)
-    os.replace(tmp, out)
+    write_weights(out, result.weights, force=force)
     fid = fidelity(recipe.network, CellNet(result.weights), recipe.seed, recipe.fidelity_sequences, None, tp)
     from importlib.metadata import version
 
@@ -153,8 +150,17 @@ def train_network(recipe: TrainRecipe, out: Path, *, force: bool, command: str,
         "command": command,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
     }
-    record_path(out).write_text(json.dumps(record, indent=2) + "\n")
+    atomic.write_text(record_path(out), json.dumps(record, indent=2) + "\n", force=force)
     return record
+
+
+def write_weights(out: Path, weights: Any, *, force: bool) -> Path:
+    """The weights file, all at once (a temporary file of this writer, fsync, rename) or not at all."""
+    from stages.cellnet import save_weights
+
+    with atomic.atomic_output(out, force=force, binary=True) as f:
+        save_weights(f, weights)
+    return out
 
 
 def run_lags(runs: Any) -> dict[str, dict[str, Any]]:

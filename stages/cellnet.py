@@ -54,7 +54,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -209,8 +209,9 @@ def check_arrays(config: CellNetConfig, arrays: Mapping[str, Any]) -> str:
     return ""
 
 
-def save_weights(path: str | Path, weights: CellNetWeights) -> None:
-    """Write ``weights`` to exactly ``path`` as an uncompressed ``.npz`` with no pickled objects.
+def save_weights(path: str | Path | IO[bytes], weights: CellNetWeights) -> None:
+    """Write ``weights`` to exactly ``path`` (or an open binary file) as an uncompressed ``.npz`` with no
+    pickled objects.
 
     The archive is reproducible: fixed member order and timestamps, so equal weights give equal
     bytes (and an equal sha256).

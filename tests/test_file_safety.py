@@ -525,3 +525,153 @@ def test_10_ring_coordinates_wrap_in_replays_delta(cells_run: Path, tmp_path: Pa
     d = diff_channel(with_z(tmp_path / "a.mcap", 0.0002), with_z(tmp_path / "b.mcap", 35.9998), "/gcn/state")
     z = next(f for f in d.fields if f.field == "z_cells")
     assert z.max_abs == pytest.approx(0.0004, abs=1e-9) and z.frames_differing == 40
+
+
+# --- the writers beyond recordings: figures, tables, weights, synthetic folders ---------------------
+# Each wrote a fixed NAME.partial (or, for synth, moved the old folder to a fixed .NAME.old-PID) and
+# renamed it without an fsync; they now go through pipeline.atomic.
+
+def _plant(out: Path) -> Path:
+    """A link at the fixed temporary name the old writers used, pointing at a file of someone else's."""
+    victim = out.parent / "victim.txt"
+    victim.write_text("precious")
+    out.with_name(out.name + ".partial").symlink_to(victim)
+    return victim
+
+
+def _write_plot(out: Path) -> None:
+    import numpy as np
+
+    from pipeline.plot import Curve, plot_topdown
+
+    xyz = np.c_[np.arange(5.0), np.arange(5.0) ** 2, np.zeros(5)]
+    plot_topdown(out, [Curve("gt", xyz, "gt"), Curve("vo", xyz + 0.1, "vo")], "test")
+
+
+def _write_demo_table(out: Path) -> None:
+    from pipeline.commands.demo import _write_table
+
+    _write_table(out, [{"run": "r", "trajectory": "vo", "rmse_m": 1.5}])
+
+
+def _write_sweep_table(out: Path) -> None:
+    from pipeline.sweep.results import _atomic
+
+    _atomic(out, "trial,status\n")
+
+
+WRITERS = {"plot.png": _write_plot, "results.md": _write_demo_table, "trials.csv": _write_sweep_table}
+
+
+@pytest.mark.parametrize("name", sorted(WRITERS))
+def test_5_figures_and_tables_never_write_through_a_planted_link(tmp_path: Path, name: str) -> None:
+    out = tmp_path / name
+    victim = _plant(out)
+    WRITERS[name](out)
+    assert victim.read_text() == "precious"
+    assert out.is_file() and not out.is_symlink() and out.stat().st_size > 0
+    assert _leftovers(tmp_path) == []  # the planted link was superseded (removed, not followed)
+
+
+@pytest.mark.parametrize("name", sorted(WRITERS))
+def test_9_a_failed_figure_or_table_write_leaves_nothing(tmp_path: Path, name: str,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The disk filling at the fsync before the rename: a one-line error, the old file kept, no
+    temporary file left."""
+    from pipeline.errors import PipelineError
+
+    out = tmp_path / name
+    out.write_text("the old one")
+
+    def full(_fd: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(PipelineError, match="the disk is full"):
+        WRITERS[name](out)
+    assert out.read_text() == "the old one"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]
+
+
+@pytest.mark.parametrize("name", sorted(WRITERS))
+def test_2_two_writers_of_one_figure_or_table_do_not_share_a_temporary_file(
+        tmp_path: Path, name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A second writer runs start to end while the first is about to rename (they shared NAME.partial:
+    the first then renamed a file that was gone)."""
+    alone = tmp_path / "alone" / name
+    alone.parent.mkdir()
+    WRITERS[name](alone)
+    out = tmp_path / name
+    real_replace = os.replace
+    interleaved: list[str] = []
+
+    def second_writer_first(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+        if not interleaved:
+            interleaved.append(str(src))
+            WRITERS[name](out)
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", second_writer_first)
+    WRITERS[name](out)
+    assert interleaved and out.read_bytes() == alone.read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["alone", name])
+
+
+def test_5_training_never_writes_its_weights_through_a_planted_link(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    out = tmp_path / "w.npz"
+    victim = _plant(out)
+    code, _o, err = _cli("train", "hdcn", "--cells", "25", "--epochs-input", "1", "--epochs", "1",
+                         "--epochs-joint", "1", "--sequences", "3", "--fidelity-sequences", "1", "--force",
+                         "-o", out)
+    assert code == 0, err
+    assert victim.read_text() == "precious"
+    from stages.cellnet import load_weights
+
+    assert load_weights(out).config.input_size == 25
+    assert _leftovers(tmp_path) == []
+
+
+def test_5_synth_replaces_a_folder_without_following_planted_names(tmp_path: Path) -> None:
+    """The old folder was moved to the fixed .NAME.old-PID: anything planted there broke the write."""
+    from pipeline.synth.sequence import make_sequence
+    from pipeline.synth.writer import write_sequence
+
+    out = tmp_path / "world"
+    write_sequence(make_sequence("figure8", 2), out)
+    planted = tmp_path / f".world.old-{os.getpid()}"
+    planted.mkdir()
+    (planted / "keep.txt").write_text("precious")
+    write_sequence(make_sequence("figure8", 3), out, force=True)
+    assert len(list(out.glob("frame_*.png"))) == 3
+    assert (planted / "keep.txt").read_text() == "precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [planted.name, "world"]
+
+
+def test_9_synth_fsyncs_every_file_and_a_failure_leaves_the_old_folder(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from pipeline.errors import PipelineError
+    from pipeline.synth.sequence import make_sequence
+    from pipeline.synth.writer import write_sequence
+
+    synced: list[str] = []
+    real_fsync = os.fsync
+
+    def count(fd: int) -> None:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}") if os.path.exists("/proc/self/fd") else str(fd))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", count)
+    out = tmp_path / "world"
+    write_sequence(make_sequence("figure8", 3), out)
+    names = {Path(s).name for s in synced}
+    assert {"frame_000000.png", "frame_000002.png", "times.txt", "meta.json"} <= names
+
+    def full(_fd: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(PipelineError, match="the disk is full"):
+        write_sequence(make_sequence("figure8", 4), out, force=True)
+    assert len(list(out.glob("frame_*.png"))) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["world"]

@@ -11,7 +11,6 @@ the trajectory plot and the metrics table.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 import time
@@ -21,6 +20,7 @@ from typing import Any
 
 import click
 
+from pipeline import atomic
 from pipeline.errors import PipelineError
 
 ROUTE = "carpark-twin"
@@ -178,9 +178,7 @@ def _write_table(path: Path, rows: list[dict[str, Any]], check: str = "") -> Non
     lines += ["", f"Map RMSE / VO RMSE: {', '.join(ratios)}."]
     if check:
         lines += ["", check + "."]
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    atomic.write_text(path, "\n".join(lines) + "\n", force=True)
 
 
 if __name__ == "__main__":  # pragma: no cover

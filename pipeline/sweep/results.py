@@ -1,7 +1,8 @@
 """The results folder: ``trials.csv`` (one row per trial), ``trials.json`` (the same, exact, for
 ``--resume``), ``best.toml`` (a preset for ``pipeline run --preset``), the plots, the kept recordings.
 
-Every file is written to ``NAME.partial`` and renamed, so an interrupted sweep leaves complete files.
+Every file is written through ``pipeline.atomic`` (a temporary file of its own, fsync, rename), so an
+interrupted sweep leaves complete files.
 """
 
 from __future__ import annotations
@@ -10,11 +11,11 @@ import csv
 import io
 import json
 import math
-import os
 import shutil
 from pathlib import Path
 from typing import Any
 
+from pipeline import atomic
 from pipeline.errors import PipelineError
 from pipeline.sweep.objective import Objective
 from pipeline.sweep.spec import SweepSpec
@@ -28,10 +29,7 @@ TRIALS_DIR = "trials"
 
 
 def _atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic.write_text(path, text, force=True)
 
 
 def trial_folder(folder: Path, number: int) -> Path:
@@ -200,9 +198,7 @@ def plot_objective(path: Path, spec: SweepSpec, rows: list[dict[str, Any]], base
         ax.grid(True, linewidth=0.4, alpha=0.5)
     fig.suptitle(f"{spec.path.name}: {len(rows)} trials, {spec.algorithm} search", fontsize=9)
     fig.tight_layout()
-    tmp = path.with_name(path.name + ".partial")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
+    atomic.save_figure(fig, path, format="png")
 
 
 def _axis_values(d: Any, values: Any) -> list[Any]:

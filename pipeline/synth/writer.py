@@ -10,15 +10,13 @@ reads them; the other files are not images and are ignored by the folder reader)
     meta.json              route, seed, camera, ramps, stops, revisits, suggested VO parameters
 
 Nothing appears under ``DIR`` until every file is written: the sequence is rendered into a hidden
-sibling folder, which then takes the final name.
+sibling folder of this writer's own (``pipeline.atomic.NewFolder``: files created exclusively and
+fsynced), which then takes the final name.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +24,7 @@ from pathlib import Path
 
 import cv2
 
+from pipeline.atomic import NewFolder
 from pipeline.errors import PipelineError
 from pipeline.synth import sequence as sq
 
@@ -66,10 +65,7 @@ def write_sequence(seq: sq.Sequence, out: Path, *, force: bool = False, command:
     if not parent.is_dir():
         raise PipelineError(f"{out}: the folder {parent} does not exist")
     start = time.perf_counter()
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the result is an ordinary folder
+    folder = NewFolder(out)  # rendered into a hidden sibling, which takes the final name when complete
     render_s = 0.0
     try:
         pattern = image_name_pattern(seq.frames)
@@ -82,33 +78,17 @@ def write_sequence(seq: sq.Sequence, out: Path, *, force: bool = False, command:
             ok, buf = cv2.imencode(".png", img, params)
             if not ok:
                 raise PipelineError(f"cannot encode frame {i} as PNG")
-            (tmp / (pattern % i)).write_bytes(buf.tobytes())
+            folder.write(pattern % i, buf.tobytes())
             if progress is not None:
                 progress(1)
-        (tmp / "times.txt").write_text("\n".join(sq.time_strings(seq)) + "\n")
-        (tmp / "groundtruth_tum.txt").write_text(sq.tum_text(seq))
-        (tmp / "groundtruth_kitti.txt").write_text(sq.kitti_text(seq))
+        folder.write("times.txt", ("\n".join(sq.time_strings(seq)) + "\n").encode())
+        folder.write("groundtruth_tum.txt", sq.tum_text(seq).encode())
+        folder.write("groundtruth_kitti.txt", sq.kitti_text(seq).encode())
         record = sq.meta(seq, command, pattern)
-        (tmp / "meta.json").write_text(json.dumps(record, indent=2) + "\n")
-        _install(tmp, out)
+        folder.write("meta.json", (json.dumps(record, indent=2) + "\n").encode())
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        folder.discard()
         raise
+    folder.commit(replace=force)
     return WriteResult(out, seq.frames, seq.camera.width, seq.camera.height, time.perf_counter() - start,
                        render_s, record)
-
-
-def _install(tmp: Path, out: Path) -> None:
-    """Give ``tmp`` the name ``out``, replacing what is there (already allowed by ``check_target``)."""
-    old: Path | None = None
-    if (out.is_dir() and any(out.iterdir())) or (out.exists() and not out.is_dir()):
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-    elif out.is_dir():
-        out.rmdir()
-    os.replace(tmp, out)
-    if old is not None:
-        if old.is_dir():
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            old.unlink(missing_ok=True)
