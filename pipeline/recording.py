@@ -24,6 +24,7 @@ import io
 import json
 import os
 import struct
+import sys
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -427,9 +428,44 @@ def _file_sha256(path: Path) -> str:
 def parent_link(parent: Recording, child_path: Path, inherits: Iterable[str], command: str) -> dict[str, str]:
     """The ``pipeline.parent`` record of a layered child: how to find its parent and check it."""
     rel = os.path.relpath(Path(parent.path).resolve(), Path(child_path).resolve().parent)
-    return {"path": str(parent.path), "relpath": rel, "size": str(parent.path.stat().st_size),
+    return {"path": str(parent.path), "relpath": rel, "abspath": str(Path(parent.path).resolve()),
+            "size": str(parent.path.stat().st_size),
             "sha256": parent.sha256(), "command": command, "layered": "1",
             "inherits": json.dumps(sorted(inherits)), "complete": "1" if parent.complete else "0"}
+
+
+def _parent_mismatch(where: Path, link: dict[str, str]) -> tuple[str, str]:
+    """Why ``where`` is not the parent ``link`` records ("" when it is: same size, then same sha256),
+    and its sha256 when it was computed."""
+    if not where.is_file():
+        return "missing", ""
+    size = where.stat().st_size
+    if str(size) != link.get("size"):
+        return f"{size} bytes, recorded {link.get('size')}", ""
+    sha = _file_sha256(where)
+    if sha != link.get("sha256"):
+        return f"sha256 {sha[:12]}, recorded {link.get('sha256', '')[:12]}", sha
+    return "", sha
+
+
+_NOTED: set[str] = set()
+
+
+def _note_once(text: str) -> None:
+    """One line on stderr, once per process (a command may open a recording more than once)."""
+    if text not in _NOTED:
+        _NOTED.add(text)
+        print(text, file=sys.stderr)
+
+
+def _recorded_absolute(link: dict[str, str]) -> Path | None:
+    """The parent's absolute path when the child was made (``abspath``; older children: ``path`` if
+    it was given absolute)."""
+    for key in ("abspath", "path"):
+        value = link.get(key, "")
+        if value and Path(value).is_absolute():
+            return Path(value)
+    return None
 
 
 class Recording:
@@ -472,16 +508,20 @@ class Recording:
         where = Path(override) if override is not None else self.path.parent / link.get("relpath", "")
         shown = f"{where}" if override is not None else f"{where} (recorded as {link.get('path', '?')})"
         hint = "; pass --parent PATH if it moved"
-        if not where.is_file():
+        problem, sha = _parent_mismatch(where, link)
+        if problem and override is None:
+            # The child moved without its parent: the parent may still be where it was recorded.
+            recorded = _recorded_absolute(link)
+            if recorded is not None and recorded != where.absolute():
+                again, recorded_sha = _parent_mismatch(recorded, link)
+                if not again:
+                    _note_once(f"note: {self.path}: its parent is not at {where}; reading {recorded}, its "
+                               f"recorded absolute path (same size and sha256)")
+                    problem, where, sha = "", recorded, recorded_sha
+        if problem == "missing":
             raise PipelineError(f"{self.path}: its parent recording {shown} is missing{hint}")
-        size = where.stat().st_size
-        if str(size) != link.get("size"):
-            raise PipelineError(f"{self.path}: its parent {where} has changed ({size} bytes, recorded "
-                                f"{link.get('size')}){hint}")
-        sha = _file_sha256(where)
-        if sha != link.get("sha256"):
-            raise PipelineError(f"{self.path}: its parent {where} has changed (sha256 {sha[:12]}, "
-                                f"recorded {link.get('sha256', '')[:12]}){hint}")
+        if problem:
+            raise PipelineError(f"{self.path}: its parent {where} has changed ({problem}){hint}")
         rec = Recording(where, strict=self.strict)
         rec.file._sha256 = sha
         return rec

@@ -73,19 +73,39 @@ def test_flatten_and_flat_run_are_the_chain_in_one_file(chain: dict[str, Path]) 
         assert a[topic] == b[topic], topic
 
 
-def test_missing_moved_or_changed_parent_is_one_line_naming_it(chain: dict[str, Path], tmp_path: Path) -> None:
+def test_a_moved_child_finds_its_parent_at_the_recorded_absolute_path(chain: dict[str, Path],
+                                                                       tmp_path: Path) -> None:
     child = tmp_path / "child.mcap"
     shutil.copy(chain["map"], child)  # the child moved, its parent did not
+    out, err = _ok("inspect", child)
+    assert err.count("\n") == 1 and err.startswith(f"note: {child}: its parent is not at {tmp_path / 'cells.mcap'}")
+    assert f"reading {chain['cells'].resolve()}, its recorded absolute path (same size and sha256)" in err
+    assert "complete" in out.splitlines()[0] and "(inherited)" in out
+    assert Recording(child).metadata["pipeline.parent"]["abspath"] == str(chain["cells"].resolve())
+    assert Recording(child).chain_paths()[1] == chain["cells"].resolve()
+
+
+def test_missing_moved_or_changed_parent_is_one_line_naming_it(chain: dict[str, Path], tmp_path: Path) -> None:
+    made = tmp_path / "made"
+    made.mkdir()
+    shutil.copy(chain["cells"], made / "cells.mcap")
+    _ok("run", made / "cells.mcap", "--stages", "expmap", "--set", "expmap.graph_every=5", "-o", made / "map.mcap")
+    child = tmp_path / "moved" / "map.mcap"
+    child.parent.mkdir()
+    (made / "map.mcap").rename(child)
+    (made / "cells.mcap").rename(tmp_path / "cells.mcap")  # the parent moved too: neither path holds it
     code, _o, err = _cli("inspect", child)
     assert code == 1 and err.count("\n") == 1 and "parent recording" in err and "is missing" in err, err
     assert "cells.mcap" in err and "--parent PATH" in err
-    out, _e = _ok("inspect", child, "--parent", chain["cells"])
+    out, _e = _ok("inspect", child, "--parent", tmp_path / "cells.mcap")
     assert "complete" in out.splitlines()[0] and "(inherited)" in out
-    changed = tmp_path / "cells.mcap"
-    data = bytearray(chain["cells"].read_bytes())
+    # Back where it was recorded but changed: the recorded absolute path is not taken on trust.
+    data = bytearray((tmp_path / "cells.mcap").read_bytes())
     data[-40] ^= 1  # same size, other content
-    changed.write_bytes(bytes(data))
-    code, _o, err = _cli("export", child, "--topic", "/gcn/state", "--parent", changed)
+    (made / "cells.mcap").write_bytes(bytes(data))
+    code, _o, err = _cli("inspect", child)
+    assert code == 1 and err.count("\n") == 1 and "is missing" in err and "note:" not in err, err
+    code, _o, err = _cli("export", child, "--topic", "/gcn/state", "--parent", made / "cells.mcap")
     assert code == 1 and err.count("\n") == 1 and "has changed (sha256" in err, err
 
 
