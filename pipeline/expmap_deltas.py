@@ -20,6 +20,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
+from pipeline import topics
 from pipeline.errors import PipelineError
 from schemas import ExpmapGraph
 
@@ -89,7 +90,7 @@ class GraphDeltaEncoder:
 class GraphReassembler:
     """Rebuilds full snapshots from a recorded stream (in order); full messages pass through."""
 
-    def __init__(self, where: str = "/expmap/graph") -> None:
+    def __init__(self, where: str = topics.EXPMAP_GRAPH) -> None:
         self.where = where
         self.last: ExpmapGraph | None = None
 
@@ -121,7 +122,7 @@ class GraphReassembler:
         return full
 
 
-def reassemble(messages: Iterable[ExpmapGraph], where: str = "/expmap/graph") -> Iterator[ExpmapGraph]:
+def reassemble(messages: Iterable[ExpmapGraph], where: str = topics.EXPMAP_GRAPH) -> Iterator[ExpmapGraph]:
     """Full graphs, in order, from a recorded ``/expmap/graph`` stream (old recordings: unchanged)."""
     r = GraphReassembler(where)
     for m in messages:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import atomic
+from pipeline import atomic, topics
 from pipeline.errors import PipelineError
 from pipeline.recording import check_output
 
@@ -173,8 +173,8 @@ def run_lags(runs: Any) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for path in runs:
         rec = Recording(Path(path))
-        dec = rec.decoder("/hdcn/state")  # a clear error names the file when the channel is missing
-        states = [codec.from_proto(HdcState, dec(m.data)) for m in rec.messages(["/hdcn/state"])]
+        dec = rec.decoder(topics.HDCN_STATE)  # a clear error names the file when the channel is missing
+        states = [codec.from_proto(HdcState, dec(m.data)) for m in rec.messages([topics.HDCN_STATE])]
         if not states:
             raise PipelineError(f"{path}: /hdcn/state has no messages")
         r: dict[str, Any] = run_lag(states)

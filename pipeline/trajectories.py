@@ -20,7 +20,7 @@ from typing import TextIO
 
 import numpy as np
 
-from pipeline import codec
+from pipeline import codec, topics
 from pipeline.errors import PipelineError
 from pipeline.evaluate import OPTICAL_TO_FLU, PoseSeries, reexpress_body, series
 from pipeline.rotations import yaw_quaternions
@@ -29,10 +29,10 @@ from pipeline.sources import groundtruth as gtio
 from pipeline.sources.timestamps import read_times
 from schemas import Trajectory
 
-VO_TOPIC = "/vo/pose"
-EXPMAP_TRAJECTORY_TOPIC = "/expmap/trajectory"
-EXPMAP_POSE_TOPIC = "/expmap/pose"
-GT_TOPIC = "/groundtruth/pose"
+VO_TOPIC = topics.VO_POSE
+EXPMAP_TRAJECTORY_TOPIC = topics.EXPMAP_TRAJECTORY
+EXPMAP_POSE_TOPIC = topics.EXPMAP_POSE
+GT_TOPIC = topics.GROUNDTRUTH_POSE
 POSE_SCHEMA = "foxglove.PoseInFrame"
 TRAJECTORY_SCHEMA = Trajectory.PROTO_NAME
 TIMING_SCHEMA = "pipeline.StageTiming"

@@ -13,12 +13,13 @@ from typing import Any
 
 import click
 
+from pipeline import topics
 from pipeline.errors import PipelineError
 
 ASSOCIATIONS = ("auto", "frame", "time")
 TRAJECTORY_KINDS = ("vo", "expmap")
-GRAPH_TOPIC = "/expmap/graph"
-TRAJECTORY_TOPIC = "/expmap/trajectory"
+GRAPH_TOPIC = topics.EXPMAP_GRAPH
+TRAJECTORY_TOPIC = topics.EXPMAP_TRAJECTORY
 
 
 @dataclass(frozen=True)

@@ -17,13 +17,14 @@ from typing import Any
 
 import numpy as np
 
+from pipeline import topics
 from pipeline.errors import PipelineError
 
 _NOT_METRICS = {"frames", "matched", "time_cost_s", "scale"}
 """Numeric eval fields that describe the run rather than its accuracy (kept out of the table)."""
 
 
-GT_TOPIC = "/groundtruth/pose"
+GT_TOPIC = topics.GROUNDTRUTH_POSE
 
 
 def has_groundtruth(recording: Path) -> bool:

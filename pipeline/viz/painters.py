@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from pipeline import topics
 from schemas import (CompressedImage, ExpmapGraph, GcState, HdcState, PoseInFrame, StageTiming, Trajectory,
                      VoOdometry, VtMatch)
 
@@ -24,13 +25,13 @@ Color = tuple[int, int, int]
 
 # Per-topic colours, so a channel looks the same in the 3D view and in the plots.
 TOPIC_COLORS: dict[str, Color] = {
-    "/vo/pose": (66, 135, 245),
-    "/groundtruth/pose": (60, 180, 75),
-    "/expmap/pose": (245, 130, 48),
-    "/expmap/graph": (230, 25, 75),
-    "/expmap/trajectory": (255, 200, 40),
-    "/hdcn/state": (145, 30, 180),
-    "/gcn/state": (0, 160, 160),
+    topics.VO_POSE: (66, 135, 245),
+    topics.GROUNDTRUTH_POSE: (60, 180, 75),
+    topics.EXPMAP_POSE: (245, 130, 48),
+    topics.EXPMAP_GRAPH: (230, 25, 75),
+    topics.EXPMAP_TRAJECTORY: (255, 200, 40),
+    topics.HDCN_STATE: (145, 30, 180),
+    topics.GCN_STATE: (0, 160, 160),
 }
 RING_COLORS: tuple[Color, ...] = ((145, 30, 180), (240, 50, 230), (0, 130, 200))
 GREY: Color = (150, 150, 150)
@@ -275,7 +276,7 @@ class HdcPainter(Painter):
 
     def paint(self, frames: np.ndarray, times: np.ndarray, msgs: Sequence[HdcState]) -> list[Paint]:
         t = self.topic
-        color = self.style.color(TOPIC_COLORS["/hdcn/state"])
+        color = self.style.color(TOPIC_COLORS[topics.HDCN_STATE])
         yaw = np.array([m.yaw_rad for m in msgs])
         unwrapped = _unwrap(self._last_yaw, yaw)
         self._last_yaw = float(unwrapped[-1])
@@ -339,7 +340,8 @@ class GcPainter(Painter):
         angles = np.array([(math.atan2(m.x_num, m.x_den), math.atan2(m.y_num, m.y_den),
                             math.atan2(m.z_num, m.z_den)) for m in msgs])
         out.append(Paint(f"{t}/heading", "gc_rings", _heading_arrows(angles, self.CENTERS),
-                         static=lambda: rr.Arrows2D.from_fields(colors=[self.style.color(TOPIC_COLORS["/gcn/state"])])))
+                         static=lambda: rr.Arrows2D.from_fields(
+                             colors=[self.style.color(TOPIC_COLORS[topics.GCN_STATE])])))
         out.append(Paint(f"{t}/ring_base", "gc_rings", static=lambda: _ring_base(self.CENTERS, ["x", "y", "z"])))
         out.extend(_activity_rings(f"{t}/rings", "gc_rings", msgs, lambda m: m.activity, 3, self.CENTERS,
                                    list(RING_COLORS)))
@@ -408,7 +410,7 @@ class GraphPainter(Painter):
 
     def paint(self, frames: np.ndarray, times: np.ndarray, msgs: Sequence[ExpmapGraph]) -> list[Paint]:
         t = self.topic
-        color = self.style.color(TOPIC_COLORS["/expmap/graph"])
+        color = self.style.color(TOPIC_COLORS[topics.EXPMAP_GRAPH])
         # A snapshot whose coordinate arrays disagree in length is drawn empty rather than guessed at.
         nodes = [np.stack([np.asarray(m.node_x), np.asarray(m.node_y), np.asarray(m.node_z)], axis=-1)
                  .reshape(-1, 3) if len(m.node_x) == len(m.node_y) == len(m.node_z) else np.zeros((0, 3))
@@ -459,7 +461,7 @@ class TrajectoryPainter(Painter):
     def paint(self, frames: np.ndarray, times: np.ndarray, msgs: Sequence[Trajectory]) -> list[Paint]:
         strips = [np.stack([np.asarray(m.x), np.asarray(m.y), np.asarray(m.z)], axis=-1).reshape(-1, 3)
                   if len(m.x) == len(m.y) == len(m.z) else np.zeros((0, 3)) for m in msgs]
-        color = self.style.color(TOPIC_COLORS["/expmap/trajectory"])
+        color = self.style.color(TOPIC_COLORS[topics.EXPMAP_TRAJECTORY])
         return [Paint(f"{self.topic}/path", "world", rr.LineStrips3D.columns(strips=strips),
                       static=lambda: rr.LineStrips3D.from_fields(colors=[color], radii=[0.12]))]
 
