@@ -5,7 +5,8 @@ A writer never opens its final path. It creates a temporary file of its own besi
 planted link is never written through), ``fsync``\\ s it and renames it over the final name. Every
 failure path removes that temporary file; only an interrupted recording keeps what it wrote, moved to
 ``NAME.partial`` when that name is free. An output that is a symbolic link is refused, as is an
-existing one without ``--force``.
+existing one without ``--force``. ``atomic_path`` serves libraries that write by file name,
+``save_figure`` matplotlib figures, and ``NewFolder`` a folder of files (``pipeline synth``).
 """
 
 from __future__ import annotations
@@ -261,8 +262,13 @@ def atomic_outputs(paths: list[Path], *, force: bool = False) -> Iterator[list[I
             for u in temps:
                 u.path.unlink(missing_ok=True)
             raise OutputExistsError(f"{t.final} became a symbolic link while writing; refusing it")
-    for t in temps:
-        os.replace(t.path, t.final)
+    for i, t in enumerate(temps):
+        try:
+            os.replace(t.path, t.final)
+        except OSError as exc:
+            for u in temps[i:]:
+                u.discard()
+            raise os_error(t.final, exc) from None
         t.done = True
     if force:
         for p in paths:
