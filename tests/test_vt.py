@@ -63,6 +63,12 @@ def test_port_settings_reproduce_the_port_templates(port_run: Path, reference_di
     # Re-entries happen (frames 5-8 alternate between templates 3 and 4) and inject the closed-form energy.
     injected = [m for m in got if m.inject]
     assert injected and all(m.energy == pytest.approx(ENERGY, rel=1e-15) and m.decay == 0.5 for m in injected)
+
+
+def test_port_settings_match_or_create_by_the_threshold(port_run: Path) -> None:
+    """On any frames (the real kitti07 or the synthetic stand-in): a template is made exactly when the
+    best score exceeds 3.4, a match is the best template, and only a re-entry injects energy."""
+    got = _matches(port_run)
     assert all(m.energy == 0.0 for m in got if not m.inject)
     for m in got[4:]:
         assert m.created == (m.score > 3.4)
