@@ -14,7 +14,8 @@ NAMES = {v for k, v in vars(topics).items() if k.isupper() and isinstance(v, str
 
 def test_every_channel_name_is_spelled_only_in_topics() -> None:
     assert len(NAMES) == 10
-    literal = re.compile(r"""["'](%s)["']""" % "|".join(re.escape(n) for n in sorted(NAMES)))
+    names = "|".join(re.escape(n) for n in sorted(NAMES))
+    literal = re.compile(r"""["'](""" + names + r""")["']""")
     found = []
     for path in sorted((REPO / "pipeline").rglob("*.py")) + sorted((REPO / "stages").rglob("*.py")):
         if path == REPO / "pipeline" / "topics.py":
