@@ -646,6 +646,11 @@ def test_5_synth_replaces_a_folder_without_following_planted_names(tmp_path: Pat
     assert len(list(out.glob("frame_*.png"))) == 3
     assert (planted / "keep.txt").read_text() == "precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == [planted.name, "world"]
+    link = tmp_path / "link"
+    link.symlink_to(out)
+    code, _o, err = _cli("synth", "--route", "figure8", "--frames", "2", "-o", link, "--force")
+    _one_line_error(code, err, "is a symbolic link")
+    assert len(list(out.glob("frame_*.png"))) == 3 and link.is_symlink()
 
 
 def test_9_synth_fsyncs_every_file_and_a_failure_leaves_the_old_folder(tmp_path: Path,

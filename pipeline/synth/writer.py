@@ -44,7 +44,10 @@ class WriteResult:
 
 
 def check_target(out: Path, force: bool) -> None:
-    """Refuse a non-empty existing folder (or a file) unless ``force``."""
+    """Refuse a non-empty existing folder (or a file) unless ``force``, and a link always."""
+    if out.is_symlink():
+        raise PipelineError(f"{out} is a symbolic link; refusing to replace it (remove it or choose another "
+                            f"output)")
     if out.is_dir():
         if any(out.iterdir()) and not force:
             raise PipelineError(f"{out} exists and is not empty; pass --force to replace it")
