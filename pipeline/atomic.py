@@ -17,7 +17,7 @@ import re
 import secrets
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
@@ -71,6 +71,19 @@ def os_error(path: Path, exc: OSError) -> PipelineError:
     return PipelineError(f"cannot write {path}: {reason}")
 
 
+@contextmanager
+def _undone_on_error(undo: Callable[[], None], path: Path) -> Iterator[None]:
+    """Run ``undo`` (remove a temporary file or folder) when the block fails; an OSError becomes one line."""
+    try:
+        yield
+    except OSError as exc:
+        undo()
+        raise os_error(path, exc) from None
+    except BaseException:
+        undo()
+        raise
+
+
 class TempFile:
     """A temporary file of one writer beside ``final``; ``commit`` renames it, ``discard`` removes it."""
 
@@ -111,17 +124,11 @@ class TempFile:
 
     def commit(self) -> Path:
         """fsync, then rename over the final name (a link there is replaced, never followed)."""
-        try:
+        with _undone_on_error(self.discard, self.final):
             self._sync_close()
             if self.final.is_symlink():
                 raise OutputExistsError(f"{self.final} became a symbolic link while writing; refusing it")
             os.replace(self.path, self.final)
-        except OSError as exc:
-            self.discard()
-            raise os_error(self.final, exc) from None
-        except BaseException:
-            self.discard()
-            raise
         self.done = True
         _sync_folder(self.final.parent)
         return self.final
@@ -171,24 +178,25 @@ def remove_stale_partial(final: Path) -> None:
 
 
 @contextmanager
-def atomic_output(path: Path, *, force: bool = False, binary: bool = False, checked: bool = False
-                  ) -> Iterator[IO[Any]]:
-    """Write ``path`` all at once or not at all: yields the temporary file; on any error it is removed."""
+def _written(path: Path, force: bool, checked: bool, binary: bool) -> Iterator[TempFile]:
+    """A temporary file for ``path``, committed when the block ends and removed on any error."""
     path = Path(path)
     if not checked:
         check_output(path, force)
     tmp = TempFile(path, binary=binary)
-    try:
-        yield tmp.file
-    except OSError as exc:
-        tmp.discard()
-        raise os_error(path, exc) from None
-    except BaseException:
-        tmp.discard()
-        raise
+    with _undone_on_error(tmp.discard, path):
+        yield tmp
     tmp.commit()
     if force:
         remove_stale_partial(path)
+
+
+@contextmanager
+def atomic_output(path: Path, *, force: bool = False, binary: bool = False, checked: bool = False
+                  ) -> Iterator[IO[Any]]:
+    """Write ``path`` all at once or not at all: yields the temporary file; on any error it is removed."""
+    with _written(path, force, checked, binary) as tmp:
+        yield tmp.file
 
 
 @contextmanager
@@ -196,22 +204,9 @@ def atomic_path(path: Path, *, force: bool = False, checked: bool = False) -> It
     """For a library that writes a file by name (torch's ONNX export, zipfile): yields this writer's
     own temporary path (created empty and exclusively, so no link stands there) to write; it is
     fsynced and renamed over ``path`` when the block ends, removed on any failure."""
-    path = Path(path)
-    if not checked:
-        check_output(path, force)
-    tmp = TempFile(path)
-    tmp.file.close()
-    try:
+    with _written(path, force, checked, binary=True) as tmp:
+        tmp.file.close()
         yield tmp.path
-    except OSError as exc:
-        tmp.discard()
-        raise os_error(path, exc) from None
-    except BaseException:
-        tmp.discard()
-        raise
-    tmp.commit()
-    if force:
-        remove_stale_partial(path)
 
 
 def save_figure(fig: Any, path: Path, **savefig: Any) -> Path:
@@ -338,10 +333,10 @@ class NewFolder:
     def commit(self, replace: bool) -> Path:
         """Rename the finished folder to the final name; with ``replace`` what is there (an existing
         folder or file, or a link, never followed) is moved aside first and removed after."""
-        try:
+        old: Path | None = None
+        with _undone_on_error(self.discard, self.final):
             self._drain()
             _sync_folder(self.path)
-            old: Path | None = None
             if self.final.is_symlink() or self.final.exists():
                 if self.final.is_dir() and not self.final.is_symlink() and not any(self.final.iterdir()):
                     self.final.rmdir()
@@ -350,13 +345,12 @@ class NewFolder:
                 else:
                     old = self.final.with_name(f".{self.final.name}.{secrets.token_hex(6)}.old")
                     os.replace(self.final, old)  # a fresh random name: nothing else stands there
-            os.replace(self.path, self.final)
-        except OSError as exc:
-            self.discard()
-            raise os_error(self.final, exc) from None
-        except BaseException:
-            self.discard()
-            raise
+            try:
+                os.replace(self.path, self.final)
+            except BaseException:
+                if old is not None:
+                    os.replace(old, self.final)  # the old folder back under its name
+                raise
         _sync_folder(self.final.parent)
         if old is not None:
             if old.is_dir() and not old.is_symlink():
