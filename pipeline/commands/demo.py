@@ -11,7 +11,6 @@ the trajectory plot and the metrics table.
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -87,10 +86,8 @@ def command(output: Path, frames: int | None, seed: int, jobs: int, viz_text: st
     _cv_one_thread()
 
     world = output / "world"
-    if world.exists():
-        shutil.rmtree(world)
     seq = make_sequence(ROUTE, frames, seed)
-    w = write_sequence(seq, world, command=command_line)
+    w = write_sequence(seq, world, force=True, command=command_line)  # replaces an earlier world when done
     _say(f"[1/5] synthesized {w.frames} frames of the {ROUTE} route in {w.wall_s:.1f} s -> {world}")
 
     rec = output / f"{ROUTE}.mcap"
