@@ -17,9 +17,10 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from pipeline import topics
 from schemas import (CompressedImage, ExpmapGraph, GcState, HdcState, PoseInFrame, StageTiming, Trajectory,
                      VoOdometry, VtMatch)
+
+from pipeline import topics  # noqa: I001  (below schemas: keeps a merge with the viewer's new imports clean)
 
 Color = tuple[int, int, int]
 
