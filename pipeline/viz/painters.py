@@ -20,7 +20,7 @@ import rerun as rr
 from schemas import (CompressedImage, ExpmapGraph, GcState, HdcState, PoseInFrame, StageTiming, Trajectory,
                      VoOdometry, VtMatch)
 
-from pipeline import topics  # noqa: I001  (below schemas: keeps a merge with the viewer's new imports clean)
+from pipeline import topics
 
 Color = tuple[int, int, int]
 
