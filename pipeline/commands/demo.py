@@ -11,8 +11,6 @@ the trajectory plot and the metrics table.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -21,6 +19,7 @@ from typing import Any
 
 import click
 
+from pipeline import atomic
 from pipeline.errors import PipelineError
 
 ROUTE = "carpark-twin"
@@ -87,10 +86,8 @@ def command(output: Path, frames: int | None, seed: int, jobs: int, viz_text: st
     _cv_one_thread()
 
     world = output / "world"
-    if world.exists():
-        shutil.rmtree(world)
     seq = make_sequence(ROUTE, frames, seed)
-    w = write_sequence(seq, world, command=command_line)
+    w = write_sequence(seq, world, force=True, command=command_line)  # replaces an earlier world when done
     _say(f"[1/5] synthesized {w.frames} frames of the {ROUTE} route in {w.wall_s:.1f} s -> {world}")
 
     rec = output / f"{ROUTE}.mcap"
@@ -178,9 +175,7 @@ def _write_table(path: Path, rows: list[dict[str, Any]], check: str = "") -> Non
     lines += ["", f"Map RMSE / VO RMSE: {', '.join(ratios)}."]
     if check:
         lines += ["", check + "."]
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    atomic.write_text(path, "\n".join(lines) + "\n", force=True)
 
 
 if __name__ == "__main__":  # pragma: no cover
