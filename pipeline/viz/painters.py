@@ -17,12 +17,10 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
+from pipeline import topics
 from pipeline.evaluate import closure_is_true
-from pipeline.topics import GROUNDTRUTH_POSE
 from schemas import (CompressedImage, ExpmapGraph, GcState, HdcState, PoseInFrame, StageTiming, Trajectory,
                      VoOdometry, VtMatch)
-
-from pipeline import topics
 
 Color = tuple[int, int, int]
 
@@ -552,13 +550,13 @@ def make_painters(channels: dict[str, type], style: Style) -> dict[str, Painter]
     """The painters of one recording's channels, in the order they must paint each batch: the ground
     truth first, so that the map's closures painted after it can be told true or false."""
     painters = {t: p for t, s in sorted(channels.items()) if (p := painter_for(t, s, style)) is not None}
-    gt = painters.get(GROUNDTRUTH_POSE)
+    gt = painters.get(topics.GROUNDTRUTH_POSE)
     if isinstance(gt, PosePainter):
         gt.track = GroundTruthTrack()
         for p in painters.values():
             if isinstance(p, GraphPainter):
                 p.truth = gt.track
-        painters = {GROUNDTRUTH_POSE: gt, **{t: p for t, p in painters.items() if t != GROUNDTRUTH_POSE}}
+        painters = {topics.GROUNDTRUTH_POSE: gt, **{t: p for t, p in painters.items() if t != topics.GROUNDTRUTH_POSE}}
     return painters
 
 
