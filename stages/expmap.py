@@ -120,7 +120,15 @@ class ExpmapParams:
 
     height_gate: float = 1.0
     """A matched node more than this above or below the map's current pose (VO units) is another deck:
-    never a closure (a multi-storey carpark's decks look alike)."""
+    never a closure (a multi-storey carpark's decks look alike). A far match may differ in height by up to
+    ``height_gate + height_rate * climb`` (below)."""
+
+    height_rate: float = 0.25
+    """Height drift allowed per VO unit climbed or descended (summed |height_v|) between the matched node's
+    creation and now: the VO's height comes from its ramp schedule and each ramp's error adds up (the
+    carpark's return to its start is 1.3-1.9 units low after a ramp up and one down, about 7 units of
+    climb). Below 0.5, a match implying that the whole climb in between was wrong, as a match onto the deck
+    left behind does, is still refused."""
 
     seq_matches: int = 3
     """Verification by sequence (SeqSLAM's idea): this many successive matches, each onto a different
@@ -143,6 +151,11 @@ class ExpmapParams:
     place (a corridor of repeated segments, a template seen in several places) and the match is
     rejected, like NeuroSLAM's hash collision."""
 
+    rival_factor: float = 2.0
+    """A far match that the odometric gate refuses but would pass with gates this many times wider is a
+    rival place: the gate alone separates it from the accepted one, so while it is being confirmed no
+    closure is accepted (a ratio test, like Lowe's on descriptor distances)."""
+
     seq_gap: int = 15
     """Largest number of frames between two successive matches of one sequence."""
 
@@ -152,9 +165,12 @@ class ExpmapParams:
     accepted closure: a heading error growing steadily to dyaw over d displaces the end by about
     d dyaw / 2, on top of the drift in length."""
 
-    corr_rate: float = 0.05
+    corr_rate: float = 0.2
     """Share of the distance travelled since the last accepted closure that the odometry may have
-    drifted in length (0.05: 5 %, about three times the synthetic routes' VO drift)."""
+    drifted in length (0.2: the scanline VO's units per metre vary by a factor of two between the
+    carpark's straights and its turns, and its return to the start after 60 m is 15 % off). Wide on
+    purpose: the rival test (``rival_factor``) and the hypothesis tracking, not this gate, keep a
+    repeated place from closing."""
 
     corr_yaw_deg: float = 10.0
     """A closure may turn the map's current pose by at most ``corr_yaw_deg + corr_turn_rate * turned``
@@ -213,7 +229,7 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_yaw_deg", "height_gate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap",
+        for name in ("near_xy", "near_yaw_deg", "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor",
                      "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn",
                      "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
@@ -241,6 +257,9 @@ class Sequence:
     frame: int
     delta: tuple[float, float, float, float]
     count: int
+    old: bool = True
+    """False for a visit made less than ``min_loop`` ago (the same stretch of road): it never closes a
+    loop, but while it is being confirmed it makes the place ambiguous."""
 
 
 @dataclass
@@ -271,19 +290,28 @@ class ExpmapState:
     """VO units travelled since the first frame."""
     node_odometer: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """``odometer`` when each node was created (entries ``[:graph.num_nodes]``)."""
-    seq: Sequence | None = None
-    """The sequence of agreeing far matches being verified, if any."""
+    hyps: tuple[Sequence, ...] = ()
+    """The hypotheses (sequences of agreeing far matches) being verified."""
     accepted: int = 0
     rejected: int = 0
     weights: np.ndarray | None = None
     """Each link's robust-kernel weight from the last pose-graph solve (None before any)."""
+    climb: float = 0.0
+    """VO units climbed or descended (summed |height_v|) since the first frame."""
+    node_climb: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """``climb`` when each node was created (entries ``[:graph.num_nodes]``)."""
+    turn: float = 0.0
+    """Degrees turned (summed absolute VO yaw change) since the first frame."""
+    node_turn: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """``turn`` when each node was created (entries ``[:graph.num_nodes]``)."""
 
     def copy(self) -> ExpmapState:
         return ExpmapState(self.graph.copy(), self.local.copy(), self.current, self.prev_template,
                            self.loop_closures, self.hash_collisions, self.rec_frame.copy(), self.rec_time.copy(),
                            self.rec_node.copy(), self.rec_local.copy(), self.num_frames, self.travelled,
-                           self.turned, self.odometer, self.node_odometer.copy(), self.seq,
-                           self.accepted, self.rejected, None if self.weights is None else self.weights.copy())
+                           self.turned, self.odometer, self.node_odometer.copy(), self.hyps,
+                           self.accepted, self.rejected, None if self.weights is None else self.weights.copy(),
+                           self.climb, self.node_climb.copy(), self.turn, self.node_turn.copy())
 
     def record(self, frame: int, t_ns: int) -> None:
         if self.num_frames == len(self.rec_frame):
@@ -338,7 +366,10 @@ class ExpmapStage:
         step = math.hypot(odo.trans_v, odo.height_v)
         state.travelled += step
         state.odometer += step
-        state.turned += abs(math.degrees(odo.yaw_rot_v_rad))
+        turn = abs(math.degrees(odo.yaw_rot_v_rad))
+        state.turned += turn
+        state.turn += turn
+        state.climb += abs(odo.height_v)
         if ctx.verify:
             self._match_verified(ctx, state, cells, inputs.frame, vt)
         elif vt is None:
@@ -400,11 +431,15 @@ class ExpmapStage:
 
     @staticmethod
     def _stamp(state: ExpmapState) -> None:
-        """Record the odometer at the newest node's creation."""
+        """Record the odometers (distance, climb, turn) at the newest node's creation."""
         i = state.graph.num_nodes - 1
-        if i >= len(state.node_odometer):
-            state.node_odometer = eg.grown(state.node_odometer, max(2 * len(state.node_odometer), i + 1))
-        state.node_odometer[i] = state.odometer
+        for name, value in (("node_odometer", state.odometer), ("node_climb", state.climb),
+                            ("node_turn", state.turn)):
+            arr = getattr(state, name)
+            if i >= len(arr):
+                arr = eg.grown(arr, max(2 * len(arr), i + 1))
+                setattr(state, name, arr)
+            arr[i] = value
 
     @staticmethod
     def _activate(state: ExpmapState, target: int) -> None:
@@ -465,13 +500,24 @@ class ExpmapStage:
             state.prev_template = template
             return
         fresh = vt is None or template != state.prev_template
-        old = ~near & (state.odometer - state.node_odometer[cand] >= ctx.min_loop)
-        far = old & level
+        age = state.odometer - state.node_odometer[cand]
+        old = ~near & (age >= ctx.min_loop)
+        far = old & (np.abs(delta[2]) <= ctx.height_gate + ctx.height_rate * (state.climb - state.node_climb[cand]))
         if far.any() and fresh:
-            allowed_yaw = ctx.corr_yaw_deg + ctx.corr_turn_rate * state.turned
-            allowed_xy = ctx.corr_xy + (ctx.corr_rate + 0.5 * np.abs(delta[3])) * state.travelled
+            # The drift to correct is the odometry's since the last accepted closure, and never more than
+            # its along the path from the candidate's creation to here (the map holds the rest).
+            travelled = np.minimum(state.travelled, age)
+            turned = np.minimum(state.turned, state.turn - state.node_turn[cand])
+            allowed_yaw = ctx.corr_yaw_deg + ctx.corr_turn_rate * turned
+            allowed_xy = ctx.corr_xy + (ctx.corr_rate + 0.5 * np.abs(delta[3])) * travelled
             plausible = far & (dxy <= allowed_xy) & (dyaw <= allowed_yaw)
-            if self._verify(ctx, state, cand, score, delta, plausible, frame):
+            # Places the view fits that the gate refuses only narrowly, and views repeating just behind,
+            # are rivals: they can never close, but while they are confirmed no closure is accepted.
+            wide_xy = ctx.corr_xy + (ctx.corr_rate + 0.5 * np.abs(delta[3])) * state.travelled
+            wide_yaw = ctx.corr_yaw_deg + ctx.corr_turn_rate * state.turned
+            wide = far & (dxy <= ctx.rival_factor * wide_xy) & (dyaw <= ctx.rival_factor * wide_yaw)
+            if self._verify(ctx, state, cand, score, delta, plausible, wide,
+                            self._echoes(ctx, state, cand, age, level), frame):
                 state.prev_template = template
                 return
         elif fresh and old.any():
@@ -481,44 +527,76 @@ class ExpmapStage:
         # it near and stay on it, so nodes are at most near_xy apart).
         self._create(state, cells, frame, template)
 
+    @staticmethod
+    def _echoes(ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, age: np.ndarray,
+                level: np.ndarray) -> np.ndarray:
+        """Candidates from an earlier visit of the stretch just behind (made less than ``min_loop`` ago but
+        apart from the visit in progress, whose nodes follow one another less than ``unique_gap`` apart
+        up to now): the view repeats within a few metres, as a door every 4 m does."""
+        young = np.flatnonzero(level & (age < ctx.min_loop))
+        out = np.zeros(len(cand), bool)
+        if young.size:
+            young = young[np.argsort(age[young], kind="stable")]
+            gaps = np.diff(np.r_[0.0, age[young]])
+            first = int(np.argmax(gaps >= ctx.unique_gap)) if np.any(gaps >= ctx.unique_gap) else young.size
+            out[young[first:]] = True
+        return out
+
     def _verify(self, ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, score: np.ndarray,
-                delta: np.ndarray, plausible: np.ndarray, frame: int) -> bool:
-        """Feed one far match into the sequence check; True when it completed a verified closure. Of the
-        candidates that agree, the best-scoring (eq. 14) is the node matched; ties go to the one whose
-        correction is closest to the sequence's (or, starting a sequence, the smallest)."""
+                delta: np.ndarray, plausible: np.ndarray, wide: np.ndarray, echo: np.ndarray, frame: int) -> bool:
+        """Feed one far match into the hypothesis tracking; True when it completed a verified closure.
+
+        Every visit (run of nodes made less than ``unique_gap`` apart) among the plausible candidates is a
+        hypothesis about the map's correction. A live hypothesis (one refreshed within ``seq_gap`` frames)
+        is extended by a candidate whose correction agrees with it (``seq_xy``, ``seq_yaw_deg``) and that
+        is a different node from its last one (new evidence); the rest start new hypotheses. A closure is
+        accepted when one hypothesis reaches ``seq_matches`` while no other is live: where the place
+        repeats (a door every 4 m) each repetition keeps its own hypothesis alive, and the match waits
+        until the others stop being confirmed, e.g. past a corner, where the views bear out only the true
+        place. Of the candidates that agree, the best-scoring (eq. 14) is the node matched; ties go to the
+        one whose correction is closest to the hypothesis's (or, starting one, the smallest)."""
+        live = [h for h in state.hyps if frame - h.frame <= ctx.seq_gap]
         if not plausible.any():
             state.rejected += 1
-            state.seq = None
+            state.hyps = tuple(live)
             return False
-        idx = np.flatnonzero(plausible)
-        made = np.sort(state.node_odometer[cand[idx]])
-        if np.any(np.diff(made) >= ctx.unique_gap):
-            state.rejected += 1  # ambiguous: several places fit
-            state.seq = None
-            return False
-        seq = state.seq
-        if seq is not None and frame - seq.frame <= ctx.seq_gap:
-            prev = np.array(seq.delta)
+        # The candidates' visits: runs of nodes made less than unique_gap apart. A visit with no
+        # plausible member, or with an echo, is a rival: it cannot close, but it is tracked.
+        idx = np.flatnonzero(plausible | wide | echo)
+        idx = idx[np.argsort(state.node_odometer[cand[idx]], kind="stable")]
+        visits = np.split(idx, np.flatnonzero(np.diff(state.node_odometer[cand[idx]]) >= ctx.unique_gap) + 1)
+        member = np.zeros(len(cand), np.int64)
+        for v, members in enumerate(visits):
+            member[members] = v
+        acceptable = np.array([bool(plausible[m].any() and not echo[m].any()) for m in visits])
+        explained = np.zeros(len(visits), bool)
+        grown: list[Sequence] = []
+        for h in live:
+            prev = np.array(h.delta)
             dpos = np.hypot(delta[0, idx] - prev[0], delta[1, idx] - prev[1])
             dang = np.degrees(np.abs(eg.wrap_angle(delta[3, idx] - prev[3])))
-            agree = (dpos <= ctx.seq_xy) & (dang <= ctx.seq_yaw_deg) & (cand[idx] != seq.node)
+            fits = (dpos <= ctx.seq_xy) & (dang <= ctx.seq_yaw_deg)
+            explained[np.unique(member[idx[fits]])] = True
+            agree = fits & (cand[idx] != h.node)
             if agree.any():
                 sel = idx[agree]
                 i = int(sel[np.lexsort((dpos[agree], score[sel]))[0]])
-                state.seq = Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), seq.count + 1)
-            elif np.any(cand[idx] == seq.node):
-                return False  # the same node again: no new evidence either way
+                grown.append(Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), h.count + 1,
+                                      bool(acceptable[member[i]])))
             else:
-                state.rejected += 1
-                i = self._best(idx, score, delta)
-                state.seq = Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), 1)
-        else:
-            i = self._best(idx, score, delta)
-            state.seq = Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), 1)
-        if state.seq.count < ctx.seq_matches:
+                grown.append(h)  # not confirmed this frame (or the same node again: no new evidence)
+        for v in np.flatnonzero(~explained):
+            i = self._best(visits[v], score, delta)
+            grown.append(Sequence(int(cand[i]), frame, tuple(float(x) for x in delta[:, i]), 1, bool(acceptable[v])))
+        state.hyps = tuple(grown)
+        best = max(grown, key=lambda h: (h.old, h.count))
+        if best.count < ctx.seq_matches or not best.old:
             return False
-        self._activate(state, state.seq.node)
-        state.seq = None
+        if len(grown) > 1:
+            state.rejected += 1  # ambiguous: another place is still being confirmed
+            return False
+        self._activate(state, best.node)
+        state.hyps = ()
         state.accepted += 1
         state.travelled = state.turned = 0.0
         if ctx.solver == "graph":
