@@ -37,7 +37,7 @@ gives an independent snapshot (for single-step tests or checkpoints).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
@@ -258,8 +258,10 @@ class Sequence:
     delta: tuple[float, float, float, float]
     count: int
     old: bool = True
-    """False for a visit made less than ``min_loop`` ago (the same stretch of road): it never closes a
-    loop, but while it is being confirmed it makes the place ambiguous."""
+    """False for a rival (a visit the odometric gate refuses, or one made less than ``min_loop`` ago, the
+    same stretch of road): it never closes a loop, but while it is being confirmed the place is ambiguous."""
+    run: int = 0
+    """Successive far-match frames, up to this one, in which this was the only place the view fits."""
 
 
 @dataclass
@@ -569,6 +571,7 @@ class ExpmapStage:
         for v, members in enumerate(visits):
             member[members] = v
         acceptable = np.array([bool(plausible[m].any() and not echo[m].any()) for m in visits])
+        unique = len(visits) == 1 and bool(acceptable[0])
         explained = np.zeros(len(visits), bool)
         grown: list[Sequence] = []
         for h in live:
@@ -582,20 +585,25 @@ class ExpmapStage:
                 sel = idx[agree]
                 i = int(sel[np.lexsort((dpos[agree], score[sel]))[0]])
                 grown.append(Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), h.count + 1,
-                                      bool(acceptable[member[i]])))
+                                      bool(acceptable[member[i]]), h.run + 1 if unique else 0))
+            elif fits.any():
+                grown.append(h)  # the same node again: no new evidence either way
             else:
-                grown.append(h)  # not confirmed this frame (or the same node again: no new evidence)
+                grown.append(replace(h, run=0))  # not confirmed this frame
         for v in np.flatnonzero(~explained):
             i = self._best(visits[v], score, delta)
-            grown.append(Sequence(int(cand[i]), frame, tuple(float(x) for x in delta[:, i]), 1, bool(acceptable[v])))
+            grown.append(Sequence(int(cand[i]), frame, tuple(float(x) for x in delta[:, i]), 1, bool(acceptable[v]),
+                                  int(unique)))
         state.hyps = tuple(grown)
-        best = max(grown, key=lambda h: (h.old, h.count))
-        if best.count < ctx.seq_matches or not best.old:
+        # Accepted: a place confirmed seq_matches times in a row as the only one the view fits, or
+        # confirmed seq_matches times while every other place stopped being confirmed (seq_gap frames).
+        isolated = [h for h in grown if h.old and h.count >= ctx.seq_matches and len(grown) == 1]
+        alone = [h for h in grown if h.old and h.run >= ctx.seq_matches]
+        if not (isolated or alone):
+            if any(h.old and h.count >= ctx.seq_matches for h in grown):
+                state.rejected += 1  # ambiguous: another place is still being confirmed
             return False
-        if len(grown) > 1:
-            state.rejected += 1  # ambiguous: another place is still being confirmed
-            return False
-        self._activate(state, best.node)
+        self._activate(state, (alone or isolated)[0].node)
         state.hyps = ()
         state.accepted += 1
         state.travelled = state.turned = 0.0

@@ -166,6 +166,62 @@ def test_verified_map_rejects_every_planted_match_and_keeps_the_true_ones() -> N
     assert clean_state.accepted >= 1 and all(d < 2.0 for *_x, d in _long_links(clean_state, truth))
 
 
+def _aliased_ring(side2: float) -> tuple[np.ndarray, list[int], list[FrameInputs]]:
+    """A corridor-like ring: a 20 x 20 square whose sides all look alike (a door every 4 units, four
+    templates repeating along every side), with distinctive corners (a template per corner and turn
+    frame), driven from mid-side once round, through the start, round the first corner again and 12
+    units on. The VO's yaw is exact but its length on the second side is ``side2`` times the truth, so
+    at the revisit the map is off by (side2 - 1) x 20 units across the start's side. Returns the truth
+    (x, y, yaw), the frames of the second pass's first-corner turn, and the inputs."""
+    from tests.test_expmap import _inputs
+
+    v, turn = 0.4, 15
+    moves: list[tuple[float, float, int]] = []  # (trans_v, yaw change, side index or -1 - corner)
+    for k, length in enumerate((10.0, 20.0, 20.0, 20.0, 20.0, 12.0)):
+        moves += [(v, 0.0, k)] * int(round(length / v))
+        if k < 5:
+            moves += [(0.0, math.pi / 2 / turn, -1 - k)] * turn
+    x = y = yaw = s = 0.0
+    truth, corner, frames, seen = [], [], [], set()
+    for i, (dv, dyaw, where) in enumerate(moves):
+        turn_frame = sum(1 for m in moves[:i] if m[2] == where)
+        yaw += dyaw
+        x += dv * math.cos(yaw)
+        y += dv * math.sin(yaw)
+        s += dv
+        if where >= 0:
+            t = 1 + int((s % 4.0) // 1.0)
+        else:
+            t = 100 + 15 * ((-1 - where) % 4) + turn_frame  # corners 0 and 4 are the same place
+        if where == -5:
+            corner.append(i)
+        vt = VtMatch(i, i, template_id=t, created=t not in seen)
+        seen.add(t)
+        truth.append((x, y, yaw))
+        frames.append(_inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0),
+                              trans_v=dv * (side2 if where == 1 else 1.0), yaw_rot=dyaw, vt=vt))
+    return np.array(truth), corner, frames
+
+
+def test_a_repeated_corridor_closes_at_the_corner_that_sets_it_apart() -> None:
+    """Along the sides every view fits a place every 4 units, so each repetition within the odometric gate
+    is a rival hypothesis and no closure is taken there (nor, on the first lap, onto the same side a few
+    doors back); the first corner's views fit one place only, and three of them in a row close the loop,
+    onto the true place. Side 2's VO is 30 % long (6 units of drift), more than the earlier 5 % length
+    gate allowed: with that gate (``corr_rate=0.05``) the same route does not close."""
+    truth, corner, frames = _aliased_ring(1.3)
+    state, _traj = _run(frames)
+    links = _long_links(state, truth)
+    assert state.accepted == 1 and links  # type: ignore[attr-defined]
+    assert all(d < 2.0 for _a, _b, d in links), links
+    # The closure is made during the second pass's turn at the first corner, not along the sides.
+    assert all(corner[0] <= max(a, b) <= corner[-1] + 40 for a, b, _d in links), (links, corner)
+    assert min(max(a, b) for a, b, _d in links) <= corner[-1]
+    assert state.rejected > 0  # type: ignore[attr-defined]
+    narrow, _ = _run(frames, corr_rate=0.05)
+    assert narrow.accepted == 0  # type: ignore[attr-defined]
+
+
 def test_the_papers_rule_takes_the_planted_matches() -> None:
     """The same inputs under NeuroSLAM's template gating (verify=false): the plants become false closures,
     so the test above can fail."""
@@ -199,6 +255,33 @@ def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
     assert state.accepted == 0 and state.rejected >= 1  # type: ignore[attr-defined]
     flat, _ = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0, height_gate=100.0)
     assert flat.accepted >= 1  # type: ignore[attr-defined]
+
+
+def test_height_gate_allows_the_drift_of_the_ramps_in_between() -> None:
+    """Up a 3-unit ramp and down again, the VO's descent 40 % short, then the first run's places again (by
+    their templates; only the height gate can refuse): the map is 1.2 units high there, beyond
+    ``height_gate``, but within ``height_rate`` x the 4.8 units the VO climbed and descended since those
+    places were made, so the true return closes; with no allowance for the ramps (``height_rate=0``) it is
+    refused as another deck."""
+    from tests.test_expmap import _inputs
+
+    plan = [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # out, templates 1..30
+    plan += [(0.4, 0.0, 3.0 / 25, None)] * 25 + [(0.0, math.pi / 15, 0.0, None)] * 15  # up, turn round
+    plan += [(0.4, 0.0, -0.6 * 3.0 / 25, None)] * 25 + [(0.0, math.pi / 15, 0.0, None)] * 15  # down
+    plan += [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # over the same places
+    frames, seen = [], set()
+    for i, (dv, dyaw, dz, place) in enumerate(plan):
+        t = 1 + int(place) if place is not None else 100 + i
+        vt = VtMatch(i, i, template_id=t, created=t not in seen)
+        seen.add(t)
+        f = _inputs(i, (i * 0.4 % 36, 0.0, 0.0, 0.0, 0.0), trans_v=dv, yaw_rot=dyaw, vt=vt)
+        f.messages["/vo/odometry"] = type(f.messages["/vo/odometry"])(i, i, trans_v=dv, yaw_rot_v_rad=dyaw,
+                                                                     height_v=dz)
+        frames.append(f)
+    state, _traj = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0)
+    assert state.accepted >= 1  # type: ignore[attr-defined]
+    flat, _ = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0, height_rate=0.0)
+    assert flat.accepted == 0 and flat.rejected >= 1  # type: ignore[attr-defined]
 
 
 def test_viewer_colours_closures_kept_and_rejected() -> None:
