@@ -131,9 +131,10 @@ class ExpmapParams:
     left behind does, is still refused."""
 
     seq_matches: int = 3
-    """Verification by sequence (SeqSLAM's idea): this many successive matches, each onto a different
-    earlier node (a new template with vt), whose implied map corrections agree, before a closure is
-    accepted."""
+    """Verification by sequence (SeqSLAM's idea): this many matches of one hypothesis, each onto a
+    different earlier node (a new template with vt), whose implied map corrections agree, before a
+    closure is accepted (``ExpmapStage._verify``: in a row as the only place the view fits, or
+    while no other place is still being confirmed)."""
 
     seq_xy: float = 1.0
     """Largest difference (VO units) between successive implied corrections of one sequence."""
@@ -146,10 +147,10 @@ class ExpmapParams:
     behind the current pose are the same stretch of road, not a loop."""
 
     unique_gap: float = 3.0
-    """Uniqueness: the plausible matched nodes of one frame are grouped into visits (runs of nodes whose
-    creation odometers lie less than this apart, VO units); more than one visit fits is an ambiguous
-    place (a corridor of repeated segments, a template seen in several places) and the match is
-    rejected, like NeuroSLAM's hash collision."""
+    """Uniqueness: the matched nodes of one frame are grouped into visits (runs of nodes whose creation
+    odometers lie less than this apart, VO units), each a hypothesis about where the map is; while more
+    than one visit fits (a corridor of repeated segments, a template seen in several places) the place is
+    ambiguous and no closure is taken, like NeuroSLAM's hash collision."""
 
     rival_factor: float = 2.0
     """A far match that the odometric gate refuses but would pass with gates this many times wider is a
@@ -157,7 +158,8 @@ class ExpmapParams:
     closure is accepted (a ratio test, like Lowe's on descriptor distances)."""
 
     seq_gap: int = 15
-    """Largest number of frames between two successive matches of one sequence."""
+    """Largest number of frames between two successive matches of one hypothesis; one not confirmed for
+    longer is dropped (a repetition that stopped being seen no longer makes the place ambiguous)."""
 
     corr_xy: float = 1.0
     """Odometric plausibility: a closure that turns the map by ``dyaw`` may move its current pose by at
@@ -229,9 +231,9 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_yaw_deg", "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor",
-                     "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn",
-                     "closure_xy", "closure_yaw", "kernel"):
+        for name in ("near_xy", "near_yaw_deg", "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop",
+                     "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate",
+                     "odo_xy", "odo_yaw", "odo_turn", "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -504,7 +506,8 @@ class ExpmapStage:
         fresh = vt is None or template != state.prev_template
         age = state.odometer - state.node_odometer[cand]
         old = ~near & (age >= ctx.min_loop)
-        far = old & (np.abs(delta[2]) <= ctx.height_gate + ctx.height_rate * (state.climb - state.node_climb[cand]))
+        climbed = state.climb - state.node_climb[cand]
+        far = old & (np.abs(delta[2]) <= ctx.height_gate + ctx.height_rate * climbed)
         if far.any() and fresh:
             # The drift to correct is the odometry's since the last accepted closure, and never more than
             # its along the path from the candidate's creation to here (the map holds the rest).
@@ -548,15 +551,18 @@ class ExpmapStage:
                 delta: np.ndarray, plausible: np.ndarray, wide: np.ndarray, echo: np.ndarray, frame: int) -> bool:
         """Feed one far match into the hypothesis tracking; True when it completed a verified closure.
 
-        Every visit (run of nodes made less than ``unique_gap`` apart) among the plausible candidates is a
-        hypothesis about the map's correction. A live hypothesis (one refreshed within ``seq_gap`` frames)
-        is extended by a candidate whose correction agrees with it (``seq_xy``, ``seq_yaw_deg``) and that
-        is a different node from its last one (new evidence); the rest start new hypotheses. A closure is
-        accepted when one hypothesis reaches ``seq_matches`` while no other is live: where the place
-        repeats (a door every 4 m) each repetition keeps its own hypothesis alive, and the match waits
-        until the others stop being confirmed, e.g. past a corner, where the views bear out only the true
-        place. Of the candidates that agree, the best-scoring (eq. 14) is the node matched; ties go to the
-        one whose correction is closest to the hypothesis's (or, starting one, the smallest)."""
+        Every visit (run of nodes made less than ``unique_gap`` apart) among the candidates is a hypothesis
+        about the map's correction: the plausible ones (within the odometric gate) can close, the rivals
+        (``wide``: within ``rival_factor`` times the gate; ``echo``: a repetition of the stretch just
+        behind) cannot, but are tracked. A live hypothesis (confirmed within ``seq_gap`` frames) is extended
+        by a candidate whose correction agrees with it (``seq_xy``, ``seq_yaw_deg``) and that is a different
+        node from its last one (new evidence); the other visits start new hypotheses. A closure is accepted
+        when a plausible hypothesis has been confirmed ``seq_matches`` times in a row as the only place the
+        view fits (a corner whose views fit one place), or ``seq_matches`` times while every other
+        hypothesis stopped being confirmed. Where the place repeats (a door every 4 m) each repetition
+        keeps its own hypothesis alive, so the match waits, e.g. for a corner. Of the candidates that
+        agree, the best-scoring (eq. 14) is the node matched; ties go to the one whose correction is
+        closest to the hypothesis's (or, starting one, the smallest)."""
         live = [h for h in state.hyps if frame - h.frame <= ctx.seq_gap]
         if not plausible.any():
             state.rejected += 1
@@ -595,15 +601,13 @@ class ExpmapStage:
             grown.append(Sequence(int(cand[i]), frame, tuple(float(x) for x in delta[:, i]), 1, bool(acceptable[v]),
                                   int(unique)))
         state.hyps = tuple(grown)
-        # Accepted: a place confirmed seq_matches times in a row as the only one the view fits, or
-        # confirmed seq_matches times while every other place stopped being confirmed (seq_gap frames).
-        isolated = [h for h in grown if h.old and h.count >= ctx.seq_matches and len(grown) == 1]
-        alone = [h for h in grown if h.old and h.run >= ctx.seq_matches]
-        if not (isolated or alone):
+        in_a_row = [h for h in grown if h.old and h.run >= ctx.seq_matches]
+        only_live = [h for h in grown if h.old and h.count >= ctx.seq_matches and len(grown) == 1]
+        if not (in_a_row or only_live):
             if any(h.old and h.count >= ctx.seq_matches for h in grown):
                 state.rejected += 1  # ambiguous: another place is still being confirmed
             return False
-        self._activate(state, (alone or isolated)[0].node)
+        self._activate(state, (in_a_row or only_live)[0].node)
         state.hyps = ()
         state.accepted += 1
         state.travelled = state.turned = 0.0
