@@ -15,6 +15,14 @@ Matching, two modes:
   below the threshold is activated, none gives a new node, more than one is a "hash collision" and nothing
   happens.
 
+Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
+pose is re-entered at once. A far one must be on the same deck (``height_gate`` plus ``height_rate`` per unit
+climbed since it was made), old enough (``min_loop``) and within the odometric gate (the drift allowed since
+the last accepted closure, or since the candidate was made if that is shorter). Each visit the view fits
+is a hypothesis; a closure is taken once one plausible hypothesis has been confirmed ``seq_matches`` times
+either in a row as the only place the view fits, or while no other hypothesis (rivals included: places
+just outside the gate, ``rival_factor``, and repetitions of the stretch just behind) is being confirmed.
+
 Activating an existing node other than the active one is a loop closure: a link from the active node to it
 (when that link does not exist yet) carries the motion dead-reckoned since the active node, the dead
 reckoning restarts from the node, and the node's pose becomes the map's pose. Deliberate differences from
