@@ -231,18 +231,12 @@ def test_the_papers_rule_takes_the_planted_matches() -> None:
     assert any(d > 5.0 for *_x, d in _long_links(state, truth))
 
 
-@pytest.mark.parametrize("deck", [3.0, -3.0])
-def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
-    """A straight run, a climb of ``deck`` units, and a return over the first run's places one deck up:
-    the templates match (identical decks) but the map never closes across the decks."""
+def _ramp_frames(plan: list[tuple[float, float, float, float | None]]) -> list[FrameInputs]:
+    """Inputs for a plan of (trans_v, yaw change, height change, place) per frame: a place ``s`` gives the
+    template of metre ``int(s)`` (identical decks share them), ``None`` a new template."""
     from tests.test_expmap import _inputs
 
     frames, seen = [], set()
-    plan = [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # out, templates 1..30
-    plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
-    plan += [(0.4, 0.0, deck / 25, None)] * 25  # ramp: 10 units, new templates
-    plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
-    plan += [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # over the same places, one deck off
     for i, (dv, dyaw, dz, place) in enumerate(plan):
         t = 1 + int(place) if place is not None else 100 + i
         vt = VtMatch(i, i, template_id=t, created=t not in seen)
@@ -251,6 +245,19 @@ def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
         f.messages["/vo/odometry"] = type(f.messages["/vo/odometry"])(i, i, trans_v=dv, yaw_rot_v_rad=dyaw,
                                                                      height_v=dz)
         frames.append(f)
+    return frames
+
+
+@pytest.mark.parametrize("deck", [3.0, -3.0])
+def test_height_gate_refuses_a_match_on_another_deck(deck: float) -> None:
+    """A straight run, a climb of ``deck`` units, and a return over the first run's places one deck up:
+    the templates match (identical decks) but the map never closes across the decks."""
+    plan = [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # out, templates 1..30
+    plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
+    plan += [(0.4, 0.0, deck / 25, None)] * 25  # ramp: 10 units, new templates
+    plan += [(0.0, math.pi / 15, 0.0, None)] * 15  # turn round
+    plan += [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # over the same places, one deck off
+    frames = _ramp_frames(plan)
     state, _traj = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0)  # only the height gate can refuse
     assert state.accepted == 0 and state.rejected >= 1  # type: ignore[attr-defined]
     flat, _ = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0, height_gate=100.0)
@@ -263,21 +270,11 @@ def test_height_gate_allows_the_drift_of_the_ramps_in_between() -> None:
     ``height_gate``, but within ``height_rate`` x the 4.8 units the VO climbed and descended since those
     places were made, so the true return closes; with no allowance for the ramps (``height_rate=0``) it is
     refused as another deck."""
-    from tests.test_expmap import _inputs
-
     plan = [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # out, templates 1..30
     plan += [(0.4, 0.0, 3.0 / 25, None)] * 25 + [(0.0, math.pi / 15, 0.0, None)] * 15  # up, turn round
     plan += [(0.4, 0.0, -0.6 * 3.0 / 25, None)] * 25 + [(0.0, math.pi / 15, 0.0, None)] * 15  # down
     plan += [(0.4, 0.0, 0.0, s) for s in np.arange(0.0, 30.0, 0.4)]  # over the same places
-    frames, seen = [], set()
-    for i, (dv, dyaw, dz, place) in enumerate(plan):
-        t = 1 + int(place) if place is not None else 100 + i
-        vt = VtMatch(i, i, template_id=t, created=t not in seen)
-        seen.add(t)
-        f = _inputs(i, (i * 0.4 % 36, 0.0, 0.0, 0.0, 0.0), trans_v=dv, yaw_rot=dyaw, vt=vt)
-        f.messages["/vo/odometry"] = type(f.messages["/vo/odometry"])(i, i, trans_v=dv, yaw_rot_v_rad=dyaw,
-                                                                     height_v=dz)
-        frames.append(f)
+    frames = _ramp_frames(plan)
     state, _traj = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0)
     assert state.accepted >= 1  # type: ignore[attr-defined]
     flat, _ = _run(frames, corr_xy=1000.0, corr_yaw_deg=360.0, height_rate=0.0)
