@@ -180,13 +180,19 @@ class ExpmapParams:
     """Pose graph: extra yaw noise of a place-match link, radians."""
 
     kernel: float = 5.0
-    """Pose graph: Cauchy kernel width on place-match links, sigmas (<= 0: plain least squares)."""
+    """Pose graph: robust kernel width on place-match links, sigmas (<= 0: plain least squares)."""
+
+    redescend: bool = True
+    """Pose graph: after converging under the Cauchy kernel, continue under Geman-McClure of the same width
+    (``stages.pose_graph``: a rejected closure then stops pulling the map at all); false: Cauchy alone."""
 
     online_iterations: int = 5
-    """Pose graph: Gauss-Newton iterations after each accepted closure, during the run."""
+    """Pose graph: largest number of Levenberg-Marquardt iterations per kernel after each accepted closure,
+    during the run."""
 
     final_iterations: int = 30
-    """Pose graph: largest number of Gauss-Newton iterations of the final solve (stops on convergence)."""
+    """Pose graph: largest number of Levenberg-Marquardt iterations per kernel of the final solve (it stops
+    on convergence)."""
 
     def __post_init__(self) -> None:
         for name in ("threshold", "template_threshold", "mu_gc", "mu_hdc", "correction", "cells_per_ring"):
@@ -229,7 +235,8 @@ class ExpmapParams:
         """The pose graph's link noise model from these parameters."""
         return pg.LinkNoise(xy_per_sqrt_unit=self.odo_xy, z_per_sqrt_unit=self.odo_xy,
                             yaw_per_sqrt_unit=self.odo_yaw, yaw_per_sqrt_rad=self.odo_turn, closure_xy=self.closure_xy,
-                            closure_yaw=self.closure_yaw, kernel=self.kernel)
+                            closure_yaw=self.closure_yaw, kernel=self.kernel,
+                            redescend=self.redescend)
 
 
 @dataclass(frozen=True)

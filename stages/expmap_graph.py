@@ -46,9 +46,9 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     return math.pi - (math.pi - a) % TWO_PI if isinstance(a, float) else np.pi - (np.pi - a) % TWO_PI
 
 
-def _wrap_near(a: np.ndarray) -> np.ndarray:
-    """Angles in [-pi, pi] (either end at exactly +-pi): the relaxation's hot path, where ``rint`` is ~10x
-    cheaper than a float modulo."""
+def wrap_near(a: np.ndarray) -> np.ndarray:
+    """Angles in [-pi, pi] (either end at exactly +-pi): the hot paths of the relaxation and the pose-graph
+    solve, where ``rint`` is ~10x cheaper than a float modulo."""
     return a - TWO_PI * np.rint(a * (1.0 / TWO_PI))
 
 
@@ -215,7 +215,7 @@ def link_errors(pose: np.ndarray, link_from: np.ndarray, link_to: np.ndarray, ge
     err[X] -= geom[D_XY] * np.cos(ang)
     err[Y] -= geom[D_XY] * np.sin(ang)
     err[Z] -= geom[D_Z]
-    err[YAW] = _wrap_near(err[YAW] - geom[FACING])
+    err[YAW] = wrap_near(err[YAW] - geom[FACING])
     return err
 
 
@@ -305,7 +305,7 @@ def solve(m: ExpMapArrays, rounds: int = 3, iterations: int = 2000, tol: float =
     deg = m.degree[:n]
     for _ in range(rounds):
         # Yaw: the change that makes the wrapped facing residuals e least-squares consistent, L d = -B^T e.
-        e = _wrap_near(np.take(pose[YAW], lt) - np.take(pose[YAW], lf) - geom[FACING])
+        e = wrap_near(np.take(pose[YAW], lt) - np.take(pose[YAW], lf) - geom[FACING])
         rhs = -(np.bincount(lt, e, n) - np.bincount(lf, e, n))
         delta = _pcg(rhs[None, :], np.zeros((1, n)), lf, lt, deg, iterations, tol)[0]
         pose[YAW] = wrap_angle(pose[YAW] + delta)

@@ -6,32 +6,55 @@ poses measured in the from-node's frame: ``t = d_xy (cos heading, sin heading)``
 
     r_xy = R(yaw_a)^T (p_b - p_a) - t,    r_z = z_b - z_a - dz,    r_yaw = wrap(yaw_b - yaw_a - dyaw)
 
-and the map minimises ``sum_k rho_k(||W_k^1/2 r_k||^2)`` with diagonal weights from each link's noise
-model (``LinkNoise``: odometry drifts with the distance travelled, a closure adds a place-recognition
-uncertainty) and, on loop-closure links, a Cauchy kernel ``rho(s) = c^2 log(1 + s / c^2)``: a closure
-whose residual is many sigmas out is down-weighted to near zero instead of bending the whole map
-(the robust alternative to switchable constraints; Agarwal et al. 2013 show the two behave alike).
-Node 0 is held by a prior, so the solution is unique (the map's frame is the odometry's first pose).
+and the map minimises ``sum_k rho_k(s_k)``, ``s_k = ||W_k^1/2 r_k||^2`` the whitened squared norm, with
+diagonal weights from each link's noise model (``LinkNoise``: odometry drifts with the distance
+travelled, a closure adds a place-recognition uncertainty). Odometric links are least squares
+(``rho(s) = s``); loop-closure links carry a robust kernel of width c sigmas, so a closure whose residual
+is many sigmas out stops bending the map (the robust alternative to switchable constraints; Agarwal et
+al. 2013 show the two behave alike). Node 0 is held where it is, so the solution is unique (the map's
+frame is the odometry's first pose).
 
-Solver: Gauss-Newton with iteratively reweighted least squares for the kernel; each step solves the
-sparse normal equations ``(J^T W J) dx = -J^T W r`` with scipy's SuperLU (a sparse direct solver with
-COLAMD ordering; GTSAM and g2o use sparse Cholesky; ``benchmarks/expmap_speed.py`` compares), halving a
-step that would raise the cost. Vectorised:
-the Jacobian is assembled from arrays over all links at once, no Python loop over nodes or links.
+Robustness in two kernels (the graduated idea of Yang et al. 2020, GNC, in two steps): first Cauchy,
+``rho(s) = c^2 log(1 + s / c^2)``, which accepts a new closure whose residual is still large (its weight
+``1 / (1 + s / c^2)`` decays slowly, so the solve pulls the map in step by step); then, from the Cauchy
+optimum, Geman-McClure, ``rho(s) = c^2 s / (c^2 + s)``, whose influence redescends to zero
+(``~ c^4 / e^3`` at ``e`` sigmas against Cauchy's ``c^2 / e``). Under Cauchy alone the rejected closures
+still pull with ``c^2 / e`` each, and on a large map with weakly held long-range modes that pull moves
+the map by metres (``benchmarks/expmap_speed.py``: 8.4 units RMSE under Cauchy at its optimum, 1.06 under
+Geman-McClure, 1.06 with the outliers removed by hand).
+
+Solver, each kernel in turn:
+
+1. A linear start, yaw first (the LAGO idea, Carlone et al. 2014): with each link's kernel weight at the
+   given poses, the yaws are the weighted least-squares fit of the links' facings (wrapped against the
+   given poses), then x, y, z the weighted least-squares fit of the offsets the links predict from those
+   yaws: sparse graph-Laplacian systems in n unknowns, two rounds (weights re-evaluated in between).
+2. Levenberg-Marquardt on all of (x, y, yaw) jointly and z (its block of the normal equations is
+   separate: no residual mixes z with the others), with the kernel's second-order term in the curvature
+   (Triggs et al. 2000; clamped so each link's curvature along its residual stays >= 0): plain IRLS
+   overstates the curvature of a link whose weight is changing and converges only linearly. A step is
+   accepted when it lowers the robust cost, with the damping set by the ratio of actual to predicted
+   reduction (raised when below 0.25, dropped when above 0.75); the kernel is converged when an
+   accepted step lowers the cost by less than ``ftol`` relative or moves no unknown more than ``tol``.
+
+The normal equations are assembled from arrays over all links at once (per-link 3 x 3 blocks, no Python
+loop over nodes or links), in a fill-reducing node order found once per solve (minimum degree on the
+node graph, SuperLU's ``MMD_AT_PLUS_A``), and factorised by SuperLU in that order with diagonal pivots
+(the matrices are symmetric positive definite). ``benchmarks/expmap_speed.py`` compares with GTSAM.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-TWO_PI = 2.0 * math.pi
+from stages.expmap_graph import wrap_near
 
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return a - TWO_PI * np.rint(a / TWO_PI)
+KERNELS = ("cauchy", "geman-mcclure")
+# Relative cost reduction below which the first (Cauchy) kernel counts as converged: it only has to bring
+# the map near the optimum for the second to start from; the last kernel uses optimise's ``ftol``.
+_FIRST_FTOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -62,7 +85,11 @@ class LinkNoise:
     """Extra yaw noise of a loop-closure link, radians (3 degrees)."""
 
     kernel: float = 3.0
-    """Cauchy kernel width on closure links, in whitened units (sigmas); <= 0: no kernel (least squares)."""
+    """Robust kernel width on closure links, in whitened units (sigmas); <= 0: no kernel (least squares)."""
+
+    redescend: bool = True
+    """After converging under Cauchy, continue under Geman-McClure of the same width to convergence
+    (module docstring); false: Cauchy alone."""
 
 
 def measurements(geom: np.ndarray) -> np.ndarray:
@@ -88,83 +115,237 @@ def residuals(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, meas: np.ndarray
     c, s = np.cos(pa[3]), np.sin(pa[3])
     dx, dy = pb[0] - pa[0], pb[1] - pa[1]
     return np.stack([c * dx + s * dy - meas[0], -s * dx + c * dy - meas[1], pb[2] - pa[2] - meas[2],
-                     _wrap(pb[3] - pa[3] - meas[3])])
+                     wrap_near(pb[3] - pa[3] - meas[3])])
 
 
-def robust_weights(white: np.ndarray, closure: np.ndarray, kernel: float) -> np.ndarray:
-    """Per link, the IRLS weight of the Cauchy kernel on its whitened squared norm (1 for odometry)."""
-    if kernel <= 0:
-        return np.ones(white.shape[1])
-    s = np.sum(white * white, axis=0)
-    return np.where(closure, 1.0 / (1.0 + s / (kernel * kernel)), 1.0)
+def kernel_terms(s: np.ndarray, closure: np.ndarray, width: float, kind: str
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per link, ``rho(s)``, ``rho'(s)`` (the IRLS weight) and ``rho''(s)`` of the whitened squared norm s:
+    the kernel ``kind`` (``KERNELS``) of width ``width`` sigmas on closures, least squares elsewhere and
+    everywhere when ``width <= 0``."""
+    if width <= 0:
+        return s, np.ones_like(s), np.zeros_like(s)
+    c2 = width * width
+    if kind == "cauchy":
+        q = 1.0 + s / c2
+        r0, r1, r2 = c2 * np.log(q), 1.0 / q, -1.0 / (c2 * q * q)
+    elif kind == "geman-mcclure":
+        q = c2 + s
+        r1 = np.square(c2 / q)
+        r0, r2 = c2 * s / q, -2.0 * r1 / q
+    else:
+        raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kind!r}")
+    return np.where(closure, r0, s), np.where(closure, r1, 1.0), np.where(closure, r2, 0.0)
 
 
-def _normal_equations(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, r: np.ndarray, w: np.ndarray,
-                      prior: float) -> tuple[object, np.ndarray]:
-    """The sparse ``H = J^T W J`` (+ node 0's prior) and ``g = J^T W r`` over unknowns ``4 node + axis``."""
+class _Problem:
+    """One solve's fixed data: measurements, weights, the node order and the sparse patterns."""
+
+    def __init__(self, n: int, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray, closure: np.ndarray,
+                 noise: LinkNoise) -> None:
+        from scipy import sparse
+
+        self.n, self.k = n, len(lf)
+        self.lf, self.lt, self.closure = lf, lt, closure
+        self.meas = measurements(geom)
+        self.info = 1.0 / np.square(link_sigmas(geom, closure, noise))
+        self.root = np.sqrt(self.info)
+        # Fill-reducing order of the nodes, from the node graph's structure alone (the same every
+        # iteration); ``rank[i]`` is node i's place in it. Node 0 is held: its rows and columns are dropped.
+        one = np.ones(self.k)
+        adj = sparse.coo_matrix((one, (lf, lt)), shape=(n, n))
+        adj = adj + adj.T
+        # The unit-weight Laplacian plus the identity: the pattern of every system below, and positive definite.
+        pattern = (sparse.diags(np.asarray(adj.sum(axis=1)).ravel() + 1.0) - adj).tocsc()
+        self.rank = _lu(pattern, order=True).perm_c
+        ra, rb = self.rank[lf], self.rank[lt]
+        self.ra, self.rb = ra, rb
+        # Scalar (n x n) Laplacian pattern: entries aa, ab, ba, bb of every link.
+        rows, cols = np.r_[ra, ra, rb, rb], np.r_[ra, rb, ra, rb]
+        self.keep1 = (rows != self.rank[0]) & (cols != self.rank[0])
+        self.rows1, self.cols1 = rows[self.keep1], cols[self.keep1]
+        # (x, y, yaw) pattern: 3 x 3 blocks aa, ab, ba, bb of every link.
+        ia, ib = 3 * ra[:, None] + np.arange(3), 3 * rb[:, None] + np.arange(3)
+        self.ia, self.ib = ia, ib
+        rows3, cols3 = [], []
+        for i, j in ((ia, ia), (ia, ib), (ib, ia), (ib, ib)):
+            rows3.append(np.broadcast_to(i[:, :, None], (self.k, 3, 3)).ravel())
+            cols3.append(np.broadcast_to(j[:, None, :], (self.k, 3, 3)).ravel())
+        r3, c3 = np.concatenate(rows3), np.concatenate(cols3)
+        held = 3 * self.rank[0]
+        self.keep3 = ((r3 < held) | (r3 >= held + 3)) & ((c3 < held) | (c3 >= held + 3))
+        self.rows3, self.cols3 = r3[self.keep3], c3[self.keep3]
+
+    def evaluate(self, x: np.ndarray, width: float, kind: str) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """Robust cost, whitened residuals (4, k), rho' and rho'' at poses ``x``."""
+        u = residuals(x, self.lf, self.lt, self.meas) * self.root
+        r0, r1, r2 = kernel_terms(np.sum(u * u, axis=0), self.closure, width, kind)
+        return float(np.sum(r0)), u, r1, r2
+
+    def laplacian(self, w: np.ndarray) -> object:
+        """The n x n weighted graph Laplacian (link weights ``w``) in node order, node 0 held (identity row)."""
+        from scipy import sparse
+
+        vals = np.r_[w, -w, -w, w][self.keep1]
+        held = sparse.csc_matrix(([1.0], ([self.rank[0]], [self.rank[0]])), shape=(self.n, self.n))
+        return sparse.csc_matrix((vals, (self.rows1, self.cols1)), shape=(self.n, self.n)) + held
+
+    def incidence(self, v: np.ndarray) -> np.ndarray:
+        """Per node (in node order), the sum of ``v`` over its links as to-node minus as from-node; 0 at node 0."""
+        out = np.bincount(self.rb, v, self.n) - np.bincount(self.ra, v, self.n)
+        out[self.rank[0]] = 0.0
+        return out
+
+
+def _lu(a: object, order: bool = False) -> object:
+    """SuperLU of a symmetric positive definite matrix: diagonal pivots, in the given order (or, with
+    ``order``, a minimum-degree one, whose ``perm_c`` the caller reuses)."""
+    from scipy.sparse.linalg import splu
+
+    return splu(a, permc_spec="MMD_AT_PLUS_A" if order else "NATURAL", diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True})
+
+
+def _linear_start(p: _Problem, x: np.ndarray, width: float, kind: str, rounds: int = 2,
+                  yaw: bool = True) -> np.ndarray:
+    """Yaw first (unless ``yaw`` is false), then positions (module docstring, step 1), from the kernel
+    weights at ``x``."""
+    for _ in range(rounds):
+        _f, u, w, _r2 = p.evaluate(x, width, kind)
+        x = x.copy()
+        if yaw:
+            e = u[3] / p.root[3]  # the wrapped yaw residuals at x
+            wy = w * p.info[3]
+            delta = _lu(p.laplacian(wy)).solve(-p.incidence(wy * e))
+            x[3] = wrap_near(x[3] + delta[p.rank])
+        ang = np.take(x[3], p.lf)
+        c, s = np.cos(ang), np.sin(ang)
+        off = np.stack([c * p.meas[0] - s * p.meas[1], s * p.meas[0] + c * p.meas[1]])
+        wxy, wz = w * p.info[0], w * p.info[2]
+        # Solve for the change from x (node 0 held at its place): rhs is the weighted misfit of the offsets.
+        d = np.take(x[:3], p.lt, axis=1) - np.take(x[:3], p.lf, axis=1)
+        mis = np.stack([off[0] - d[0], off[1] - d[1], p.meas[2] - d[2]])
+        lu_xy = _lu(p.laplacian(wxy))
+        for axis in (0, 1):
+            x[axis] += lu_xy.solve(p.incidence(wxy * mis[axis]))[p.rank]
+        x[2] += _lu(p.laplacian(wz)).solve(p.incidence(wz * mis[2]))[p.rank]
+    return x
+
+
+def _levenberg_marquardt(p: _Problem, x: np.ndarray, width: float, kind: str, iterations: int, tol: float,
+                         ftol: float) -> tuple[np.ndarray, int]:
+    """Module docstring, step 2; returns the poses and the iterations taken."""
     from scipy import sparse
 
-    n = pose.shape[1]
-    k = len(lf)
-    pa, pb = np.take(pose, lf, axis=1), np.take(pose, lt, axis=1)
-    c, s = np.cos(pa[3]), np.sin(pa[3])
-    dx, dy = pb[0] - pa[0], pb[1] - pa[1]
-    ia, ib = 4 * lf, 4 * lt
-    one = np.ones(k)
-    # Rows 4k + (0: r_x, 1: r_y, 2: r_z, 3: r_yaw); columns and values of each nonzero.
-    rows = np.concatenate([np.repeat(0, 5 * k).reshape(5, k), np.repeat(1, 5 * k).reshape(5, k),
-                           np.full((2, k), 2), np.full((2, k), 3)]) + 4 * np.arange(k)
-    cols = np.concatenate([np.stack([ia, ia + 1, ia + 3, ib, ib + 1]), np.stack([ia, ia + 1, ia + 3, ib, ib + 1]),
-                           np.stack([ia + 2, ib + 2]), np.stack([ia + 3, ib + 3])])
-    vals = np.concatenate([np.stack([-c, -s, -s * dx + c * dy, c, s]), np.stack([s, -c, -c * dx - s * dy, -s, c]),
-                           np.stack([-one, one]), np.stack([-one, one])])
-    jac = sparse.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(4 * k, 4 * n))
-    wd = sparse.diags(w.T.ravel())
-    h = (jac.T @ wd @ jac).tocsc()
-    g = jac.T @ (w.T.ravel() * r.T.ravel())
-    h = h + sparse.csc_matrix((np.full(4, prior), (np.arange(4), np.arange(4))), shape=(4 * n, 4 * n))
-    return h, g
-
-
-def optimise(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray, closure: np.ndarray,
-             noise: LinkNoise, *, iterations: int = 10, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray, int]:
-    """Gauss-Newton with IRLS (module docstring) from ``pose`` (4, n), which is not modified.
-
-    Returns the solved poses, each link's final kernel weight (closures near 0 were rejected by the
-    kernel) and the iterations taken; stops when no node moves more than ``tol`` (VO units, radians).
-    """
-    from scipy.sparse.linalg import spsolve
-
-    x = np.array(pose, dtype=np.float64, copy=True)
-    n = x.shape[1]
-    if n < 2 or len(lf) == 0:
-        return x, np.ones(len(lf)), 0
-    meas = measurements(geom)
-    info = 1.0 / np.square(link_sigmas(geom, closure, noise))
-    x0 = x[:, 0].copy()
-    weight = np.ones(len(lf))
+    n, k = p.n, p.k
+    f, u, r1, r2 = p.evaluate(x, width, kind)
+    lam = 0.0
+    sel = [0, 1, 3]
+    eye = np.eye(3)
     done = 0
     for it in range(1, iterations + 1):
         done = it
-        r = residuals(x, lf, lt, meas)
-        weight = robust_weights(r * np.sqrt(info), closure, noise.kernel)
-        w = info * weight
-        h, g = _normal_equations(x, lf, lt, r, w, prior=1e6 * float(np.max(info)))
-        # Node 0's prior pulls it back to where it started (the residual of the prior is x - x0).
-        g[:4] += 1e6 * float(np.max(info)) * (x[:, 0] - x0)
-        step = spsolve(h, -g, permc_spec="COLAMD").reshape(n, 4).T
-        # Backtracking: a Gauss-Newton step that raises the (weighted) cost is halved, up to 5 times, so a
-        # start far from the optimum cannot make the solve diverge.
-        cost = float(np.sum(w * r * r))
-        for _ in range(6):
-            trial = x + step
-            trial[3] = _wrap(trial[3])
-            rt = residuals(trial, lf, lt, meas)
-            if float(np.sum(w * rt * rt)) <= cost:
+        pa, pb = np.take(x, p.lf, axis=1), np.take(x, p.lt, axis=1)
+        c, s = np.cos(pa[3]), np.sin(pa[3])
+        dx, dy = pb[0] - pa[0], pb[1] - pa[1]
+        zero, one = np.zeros(k), np.ones(k)
+        # Whitened Jacobians of (r_x, r_y, r_yaw) by (x, y, yaw) of the from- and to-node, (k, 3, 3).
+        ja = np.stack([np.stack([-c, -s, -s * dx + c * dy]), np.stack([s, -c, -c * dx - s * dy]),
+                       np.stack([zero, zero, -one])]).transpose(2, 0, 1)
+        jb = np.stack([np.stack([c, s, zero]), np.stack([-s, c, zero]), np.stack([zero, zero, one])]).transpose(2, 0, 1)
+        root3 = p.root[sel].T[:, :, None]
+        ja, jb = ja * root3, jb * root3
+        u3 = u[sel].T
+        # Curvature of rho(|u|^2)/2 in whitened units: rho' I + 2 rho'' u u^T, the second term clamped so
+        # no link's curvature along its residual is negative (Triggs' correction; IRLS drops it).
+        norm3 = np.sum(u3 * u3, axis=1)
+        coef = np.maximum(2.0 * r2, -r1 / np.maximum(norm3, 1e-300))
+        curv = r1[:, None, None] * eye + coef[:, None, None] * (u3[:, :, None] * u3[:, None, :])
+        ca, cb = curv @ ja, curv @ jb
+        jat, jbt = ja.transpose(0, 2, 1), jb.transpose(0, 2, 1)
+        hab = jat @ cb
+        vals = np.concatenate([(jat @ ca).ravel(), hab.ravel(), hab.transpose(0, 2, 1).ravel(), (jbt @ cb).ravel()])
+        h = sparse.csc_matrix((vals[p.keep3], (p.rows3, p.cols3)), shape=(3 * n, 3 * n))
+        gl = r1[:, None] * u3
+        g = (np.bincount(p.ia.ravel(), np.einsum("kij,ki->kj", ja, gl).ravel(), 3 * n)
+             + np.bincount(p.ib.ravel(), np.einsum("kij,ki->kj", jb, gl).ravel(), 3 * n))
+        held = 3 * p.rank[0]
+        g[held:held + 3] = 0.0
+        hd = np.zeros(3 * n)
+        hd[held:held + 3] = 1.0
+        h = h + sparse.diags(hd, format="csc")
+        # z: its own block (r_z depends on z alone), the same clamped curvature.
+        az = np.maximum(r1 + 2.0 * r2 * u[2] * u[2], 0.0) * p.info[2]
+        hz = p.laplacian(az)
+        gz = p.incidence(r1 * p.root[2] * u[2])
+        diag, diagz = np.maximum(h.diagonal(), 1e-12), np.maximum(hz.diagonal(), 1e-12)
+        while True:
+            try:
+                step = -_lu((h + sparse.diags(lam * diag, format="csc")).tocsc()).solve(g)
+                stepz = -_lu((hz + sparse.diags(lam * diagz, format="csc")).tocsc()).solve(gz)
+            except RuntimeError:  # singular without damping (a node held by nothing): damp and retry
+                lam = max(4.0 * lam, 1e-6)
+                continue
+            gd = g @ step + gz @ stepz
+            dhd = step @ (h @ step) + stepz @ (hz @ stepz)
+            move = step.reshape(n, 3)[p.rank]
+            # The full step, then (a cheaper retry than refactorising) half and a quarter of it; the model
+            # is of half the cost (g and h are of rho / 2).
+            for scale in (1.0, 0.5, 0.25):
+                trial = x.copy()
+                trial[0] += scale * move[:, 0]
+                trial[1] += scale * move[:, 1]
+                trial[2] += scale * stepz[p.rank]
+                trial[3] = wrap_near(trial[3] + scale * move[:, 2])
+                ft, ut, r1t, r2t = p.evaluate(trial, width, kind)
+                predicted = -(scale * gd + 0.5 * scale * scale * dhd)
+                ratio = 0.5 * (f - ft) / predicted if predicted > 0 else (1.0 if ft < f else -1.0)
+                if ratio > 1e-3:
+                    break
+            if ratio > 1e-3:
+                if scale == 1.0 and ratio > 0.75:
+                    lam = 0.0 if lam < 1e-9 else lam / 10.0
+                elif scale == 1.0 and ratio < 0.25:
+                    lam = max(4.0 * lam, 1e-6)
                 break
-            step *= 0.5
-        x = trial
-        if float(np.max(np.abs(step))) <= tol:
+            lam = max(4.0 * lam, 1e-6)
+            if lam > 1e10:  # no step lowers the cost: converged to the precision of the arithmetic
+                return x, done
+        largest = scale * max(float(np.max(np.abs(move))), float(np.max(np.abs(stepz))))
+        gain = f - ft
+        x, f, u, r1, r2 = trial, ft, ut, r1t, r2t
+        # Converged: an undamped (or barely damped) step that no longer changes the cost or the poses.
+        if lam <= 1e-6 and (gain <= ftol * abs(f) or largest <= tol):
             break
-    r = residuals(x, lf, lt, meas)
-    return x, robust_weights(r * np.sqrt(info), closure, noise.kernel), done
+    return x, done
+
+
+def optimise(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray, closure: np.ndarray,
+             noise: LinkNoise, *, iterations: int = 10, tol: float = 1e-6, ftol: float = 1e-10
+             ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The robust pose-graph solve (module docstring) from ``pose`` (4, n), which is not modified.
+
+    ``iterations`` caps the Levenberg-Marquardt iterations of each kernel; a kernel stops when an accepted
+    step lowers the cost by less than ``ftol`` relative (the first kernel: 1e-6) or moves no unknown more
+    than ``tol`` (VO units, radians). Returns the solved poses, each link's final kernel weight
+    ``rho'`` (closures near 0 were rejected) and the iterations taken in all.
+    """
+    x = np.array(pose, dtype=np.float64, copy=True)
+    n = x.shape[1]
+    lf, lt = np.asarray(lf, dtype=np.int64), np.asarray(lt, dtype=np.int64)
+    if n < 2 or len(lf) == 0:
+        return x, np.ones(len(lf)), 0
+    p = _Problem(n, lf, lt, geom, closure, noise)
+    kinds = ["cauchy", "geman-mcclure"] if noise.redescend and noise.kernel > 0 else ["cauchy"]
+    done = 0
+    for i, kind in enumerate(kinds):
+        last = i == len(kinds) - 1
+        # The linear start is kept only where it lowers the robust cost (a map already near its optimum, as
+        # in the online solves, may be better than the decoupled fit).
+        lin = _linear_start(p, x, noise.kernel, kind, rounds=2 if i == 0 else 1, yaw=i == 0)
+        if p.evaluate(lin, noise.kernel, kind)[0] < p.evaluate(x, noise.kernel, kind)[0]:
+            x = lin
+        x, it = _levenberg_marquardt(p, x, noise.kernel, kind, iterations, tol, ftol if last else _FIRST_FTOL)
+        done += it
+    _f, _u, weight, _r2 = p.evaluate(x, noise.kernel, kinds[-1])
+    return x, weight, done

@@ -68,15 +68,79 @@ def test_pose_graph_closes_a_square_loop_exactly_without_noise_in_between() -> N
 
 
 def test_cauchy_kernel_rejects_an_outlier_closure() -> None:
-    """A second closure 42 units off: least squares is dragged, the kernel keeps the true closure's answer
-    and gives the outlier a near-zero weight."""
+    """A second closure 42 units off: least squares is dragged, the Cauchy kernel keeps the true closure's
+    answer and gives the outlier a near-zero weight."""
     n = 20
     good = pg.optimise(*_chain(n, [18.0]), pg.LinkNoise(kernel=0.0))[0]
     dragged = pg.optimise(*_chain(n, [18.0, 60.0]), pg.LinkNoise(kernel=0.0))[0]
-    robust, weights, _it = pg.optimise(*_chain(n, [18.0, 60.0]), pg.LinkNoise(kernel=3.0), iterations=30)
+    robust, weights, _it = pg.optimise(*_chain(n, [18.0, 60.0]), pg.LinkNoise(kernel=3.0, redescend=False),
+                                       iterations=30)
     assert abs(dragged[0, n] - good[0, n]) > 5.0
     assert abs(robust[0, n] - good[0, n]) < 0.5
     assert weights[-1] < 0.01 and weights[-1] < 0.05 * weights[-2]
+
+
+def _laps(laps: int, side: int, every: int, outliers: int, seed: int
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Laps round a square (``side`` 1-unit steps a side, 90-degree corners, rising 0.02 a step) with exact
+    odometric links and, from every ``every``-th node of each lap after the first, an exact closure onto
+    the same place one lap earlier; then ``outliers`` closures that claim the same about a node 10-40 steps
+    off. Returns the truth (4, n), a start (the truth plus 0.3 units and 3 degrees of noise per node, node
+    0 exact), links from, to, geometry, closure flags and which links are planted."""
+    from stages import expmap_graph as eg
+
+    rng = np.random.default_rng(seed)
+    lap = 4 * side
+    n = laps * lap
+    truth = np.zeros((4, n))
+    for i in range(1, n):
+        step = np.array([1.0, 0.0, 0.02, math.pi / 2 if i % side == 0 else 0.0])
+        truth[:, i] = eg.place(truth[:, i - 1], eg.link_geometry(step))
+
+    def claim(i: int, j: int) -> np.ndarray:
+        """The link geometry from node i to the true pose of node j."""
+        rel = truth[:, j] - truth[:, i]
+        c, s = math.cos(truth[3, i]), math.sin(truth[3, i])
+        return eg.link_geometry(np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], rel[2],
+                                          eg.wrap_angle(rel[3])]))
+
+    lf, lt, geom = list(range(n - 1)), list(range(1, n)), [claim(i, i + 1) for i in range(n - 1)]
+    closures = list(range(lap, n, every))
+    for i in closures:
+        lf.append(i), lt.append(i - lap), geom.append(claim(i, i - lap))
+    for i in rng.choice(closures, outliers, replace=False):
+        off = int(rng.integers(20, 41)) * (1 if rng.uniform() < 0.5 else -1)
+        j = int(i) - lap + off if int(i) - lap + off >= 0 else int(i) - lap - off
+        lf.append(int(i)), lt.append(j), geom.append(claim(int(i), int(i) - lap))
+    k = len(lf)
+    closure = np.arange(k) >= n - 1
+    planted = np.arange(k) >= k - outliers
+    start = truth + np.stack([rng.normal(0, 0.3, n), rng.normal(0, 0.3, n), rng.normal(0, 0.3, n),
+                              rng.normal(0, math.radians(3), n)])
+    start[:, 0] = truth[:, 0]
+    return truth, start, np.array(lf), np.array(lt), np.array(geom).T, closure, planted
+
+
+def test_robust_solve_reaches_the_truth_despite_planted_outliers() -> None:
+    """Four laps of 60 nodes with exact odometry and 45 exact closures plus 8 planted false ones onto
+    places 20-40 units off: the truth is the optimum once the false ones stop pulling. The solve (Cauchy,
+    then Geman-McClure) must put every node within 5e-3 units and 5e-4 rad of the truth (what is left is
+    the planted closures' redescended pull, ~c^4 / e^3 each), give every planted closure a weight below
+    1e-3 and every true one above 0.999. Under Cauchy alone the rejected closures still pull (c^2 / e
+    each): the map stays more than 0.05 units off, which is why the solve redescends."""
+    truth, start, lf, lt, geom, closure, planted = _laps(4, 15, 4, 8, seed=3)
+    noise = pg.LinkNoise(kernel=5.0)
+    x, w, it = pg.optimise(start, lf, lt, geom, closure, noise, iterations=30)
+    err = np.abs(x - truth)
+    err[3] = np.abs(np.angle(np.exp(1j * (x[3] - truth[3]))))
+    assert float(np.max(err[:3])) < 5e-3 and float(np.max(err[3])) < 5e-4, (err.max(axis=1), it)
+    assert float(np.max(w[planted])) < 1e-3
+    assert float(np.min(w[closure & ~planted])) > 0.999
+    cauchy = pg.optimise(start, lf, lt, geom, closure, pg.LinkNoise(kernel=5.0, redescend=False), iterations=30)[0]
+    assert float(np.max(np.hypot(*(cauchy[:2] - truth[:2])))) > 0.05
+    # The solve converged: restarting it from its answer moves nothing further.
+    again = pg.optimise(x, lf, lt, geom, closure, noise, iterations=30)[0]
+    np.testing.assert_allclose(again, x, atol=1e-6)
 
 
 # --- a route with known revisits and planted false template matches -----------------------------
