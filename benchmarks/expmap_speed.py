@@ -1,6 +1,7 @@
 """Per-frame cost of the experience map against its size: the score (eq. 14), relaxation (eq. 17), a whole step.
 
 Usage: python benchmarks/expmap_speed.py [--nodes 1000,20000] [--loops 5] [--repeat 7] [--solve-nodes 20000]
+       [--seeds 2,3,4,5] [--spread-nodes 5000,40000] [--gtsam-gnc]
 
 For each size a map is built directly in the arrays (no per-frame history): a random-walk chain of nodes,
 each linked from its predecessor, plus one loop-closure link from every 10th node to a random earlier node
@@ -14,12 +15,16 @@ relaxation has real work. Then one frame is timed, best of ``--repeat``:
 * snapshot: building one ``/expmap/graph`` message of the whole map (written every ``graph_every`` frames).
 
 Then the final solve on a ``--solve-nodes`` graph of 1,000-node laps with a closure onto the previous
-lap every 20 nodes (20,000 nodes: 950 closures, 5 % of them planted outliers; ``solve_graph``), solved
-by the pose graph (``stages.pose_graph``, scipy sparse Gauss-Newton with the Cauchy kernel), by eq. 17's
-fixed point (``expmap_graph.solve``, the ``relax`` solver) and, when installed, by GTSAM 4.3 (Pose2
-between-factors with a Cauchy noise model, Levenberg-Marquardt; z is independent of x, y and yaw):
-time, iterations, the solution's RMSE against the true node positions, the kernel weights of the
-planted outliers, and the largest distance between the scipy and GTSAM solutions.
+lap every 20 nodes (20,000 nodes: 950 closures, 5 % of them planted outliers; ``solve_graph``), from two
+starts: the truth perturbed per node, and the odometry's dead reckoning. Solved by the pose graph
+(``stages.pose_graph``: Levenberg-Marquardt, Cauchy then Geman-McClure; and with Cauchy alone,
+``expmap.redescend=false``), by least squares on the true closures only (the planted ones removed by
+hand: what a perfect rejection attains), by eq. 17's fixed point (``expmap_graph.solve``, the ``relax``
+solver) and, when installed, by GTSAM 4.3 (Pose2 between-factors with a Cauchy noise model,
+Levenberg-Marquardt; with ``--gtsam-gnc`` also its graduated non-convexity with Geman-McClure, which takes
+minutes): time, iterations, the solution's RMSE against the true node positions and the kernel weights
+of the planted outliers and of the true closures. ``--seeds``: the same for more seeds and
+``--spread-nodes`` sizes, one line each (the spread).
 """
 
 from __future__ import annotations
@@ -127,8 +132,21 @@ def _rmse(x: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((x[:2] - truth[:2]) ** 2, axis=0))))
 
 
+def dead_reckoning(start: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray,
+                   closure: np.ndarray) -> np.ndarray:
+    """The odometric links composed from node 0 (eq. 16), as the map would be without any closure."""
+    out = np.zeros_like(start)
+    out[:, 0] = start[:, 0]
+    for k in np.flatnonzero(~closure):
+        out[:, lt[k]] = eg.place(out[:, lf[k]], geom[:, k])
+    return out
+
+
 def _gtsam(start: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray, closure: np.ndarray,
-           noise: object) -> tuple[np.ndarray, int]:
+           noise: object, gnc: bool = False) -> tuple[np.ndarray, int, np.ndarray]:
+    """GTSAM's solve of the same graph (x, y, yaw; z is separate and exact here): Levenberg-Marquardt with
+    a Cauchy noise model on closures, or (``gnc``) GNC with Geman-McClure, the odometry known inliers.
+    Returns the poses, iterations (0 for GNC) and each link's final weight."""
     import gtsam
 
     from stages import pose_graph as pg
@@ -139,57 +157,97 @@ def _gtsam(start: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray, 
     values = gtsam.Values()
     for i in range(start.shape[1]):
         values.insert(i, gtsam.Pose2(start[0, i], start[1, i], start[3, i]))
-    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(0, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(start[0, 0], start[1, 0], start[3, 0]),
+                                     gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
     for k in range(len(lf)):
         base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sig[0, k], sig[1, k], sig[3, k]]))
         model = (gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(noise.kernel), base)
-                 if closure[k] else base)  # type: ignore[attr-defined]
+                 if closure[k] and not gnc else base)  # type: ignore[attr-defined]
         graph.add(gtsam.BetweenFactorPose2(int(lf[k]), int(lt[k]), gtsam.Pose2(meas[0, k], meas[1, k], meas[3, k]),
                                            model))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(30)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = opt.optimize()
+    if gnc:
+        params = gtsam.GncLMParams()
+        params.setLossType(gtsam.GncLossType.GM)
+        params.setKnownInliers([0] + [k + 1 for k in np.flatnonzero(~closure).tolist()])
+        opt = gtsam.GncLMOptimizer(graph, values, params)
+        result, iterations = opt.optimize(), 0
+        weight = np.asarray(opt.getWeights())[1:]
+    else:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(30)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        result, iterations = opt.optimize(), int(opt.iterations())
+        weight = np.ones(len(lf))
+        for k in np.flatnonzero(closure):
+            e = graph.at(k + 1).unwhitenedError(result) / sig[[0, 1, 3], k]  # whitened, before the kernel
+            weight[k] = 1.0 / (1.0 + float(np.dot(e, e)) / noise.kernel ** 2)  # type: ignore[attr-defined]
     out = np.zeros_like(start)
     for i in range(start.shape[1]):
         p = result.atPose2(i)
         out[:, i] = (p.x(), p.y(), 0.0, p.theta())
-    return out, int(opt.iterations())
+    return out, iterations, weight
 
 
-def measure_solve(n: int) -> list[tuple[str, float, int, float]]:
-    """(solver, seconds, iterations, RMSE) of the final solve on ``solve_graph(n)``."""
+Row = tuple[str, float, int, float, str]
+
+
+def _verdict(w: np.ndarray, closure: np.ndarray, outlier: np.ndarray) -> str:
+    """How many planted outliers the solve rejected (weight < 0.1) and true closures it kept (> 0.5)."""
+    kept = w[closure]
+    bad = outlier[closure]
+    out, kept_in = int(np.sum(kept[bad] < 0.1)), int(np.sum(kept[~bad] > 0.5))
+    return f"{out}/{int(bad.sum())} out, {kept_in}/{int((~bad).sum())} in"
+
+
+def measure_solve(n: int, seed: int = 1, *, gtsam: bool = True, gnc: bool = False,
+                  starts: tuple[str, ...] = ("perturbed truth", "dead reckoning")) -> list[Row]:
+    """(solver, seconds, iterations, RMSE, outliers rejected / true closures kept) of the final solve on
+    ``solve_graph(n, seed)`` from each start."""
+    import dataclasses
     import time
 
     from stages import pose_graph as pg
 
-    truth, start, lf, lt, geom, closure, outlier = solve_graph(n)
-    noise = ExpmapParams().noise()
-    rows = [("dead reckoning (no solve)", 0.0, 0, _rmse(start, truth))]
-    t0 = time.perf_counter()
-    x, w, it = pg.optimise(start, lf, lt, geom, closure, noise, iterations=ExpmapParams().final_iterations)
-    rows.append(("pose graph, scipy sparse Gauss-Newton + Cauchy (default)", time.perf_counter() - t0, it,
-                 _rmse(x, truth)))
-    kept = w[closure]
-    rows.append((f"  planted outliers down-weighted below 0.1: {int(np.sum(kept[outlier[closure]] < 0.1))} of "
-                 f"{int(outlier.sum())}; true closures kept above 0.5: {int(np.sum(kept[~outlier[closure]] > 0.5))} "
-                 f"of {int((~outlier[closure]).sum())}", float("nan"), 0, float("nan")))
-    m = eg.new_map(n)
-    for i in range(n):
-        eg.add_node(m, start[:, i], np.zeros(5), i, 0)
-    for k in range(len(lf)):
-        eg.add_link(m, int(lf[k]), int(lt[k]), geom[:, k], bool(closure[k]))
-    t0 = time.perf_counter()
-    eg.solve(m)
-    rows.append(("eq. 17 fixed point (expmap.solver=relax)", time.perf_counter() - t0, 3, _rmse(m.pose[:, :n], truth)))
-    try:
-        t0 = time.perf_counter()
-        g, it = _gtsam(start, lf, lt, geom, closure, noise)
-        rows.append(("GTSAM 4.3 Pose2 + Cauchy, Levenberg-Marquardt", time.perf_counter() - t0, it, _rmse(g, truth)))
-        rows.append((f"  largest node distance, scipy vs GTSAM solution: {np.max(np.hypot(*(g[:2] - x[:2]))):.4f}",
-                     float("nan"), 0, float("nan")))
-    except ImportError:
-        rows.append(("GTSAM: not installed (pip install gtsam==4.3.0)", float("nan"), 0, float("nan")))
+    truth, perturbed, lf, lt, geom, closure, outlier = solve_graph(n, seed)
+    params = ExpmapParams()
+    noise = params.noise()
+    rows: list[Row] = []
+    for name in starts:
+        start = perturbed if name == "perturbed truth" else dead_reckoning(perturbed, lf, lt, geom, closure)
+        rows.append((f"start: {name}", 0.0, 0, _rmse(start, truth), ""))
+        for label, nz in (("pose graph, Cauchy then Geman-McClure (default)", noise),
+                          ("pose graph, Cauchy alone (redescend=false)", dataclasses.replace(noise, redescend=False))):
+            t0 = time.perf_counter()
+            x, w, it = pg.optimise(start, lf, lt, geom, closure, nz, iterations=params.final_iterations)
+            rows.append((label, time.perf_counter() - t0, it, _rmse(x, truth), _verdict(w, closure, outlier)))
+        if name == starts[0]:
+            keep = ~outlier
+            t0 = time.perf_counter()
+            x, _w, it = pg.optimise(start, lf[keep], lt[keep], geom[:, keep], closure[keep],
+                                    dataclasses.replace(noise, kernel=0.0), iterations=params.final_iterations)
+            rows.append(("least squares on the true closures only (reference)", time.perf_counter() - t0, it,
+                         _rmse(x, truth), ""))
+            m = eg.new_map(n)
+            for i in range(n):
+                eg.add_node(m, start[:, i], np.zeros(5), i, 0)
+            for k in range(len(lf)):
+                eg.add_link(m, int(lf[k]), int(lt[k]), geom[:, k], bool(closure[k]))
+            t0 = time.perf_counter()
+            eg.solve(m)
+            rows.append(("eq. 17 fixed point (expmap.solver=relax)", time.perf_counter() - t0, 3,
+                         _rmse(m.pose[:, :n], truth), ""))
+        if not gtsam:
+            continue
+        try:
+            for label, use_gnc in (("GTSAM 4.3 Pose2 + Cauchy, Levenberg-Marquardt", False),
+                                   ("GTSAM 4.3 Pose2, GNC Geman-McClure", True)):
+                if use_gnc and not (gnc and name == starts[0]):
+                    continue
+                t0 = time.perf_counter()
+                g, it, w = _gtsam(start, lf, lt, geom, closure, noise, gnc=use_gnc)
+                rows.append((label, time.perf_counter() - t0, it, _rmse(g, truth), _verdict(w, closure, outlier)))
+        except ImportError:
+            rows.append(("GTSAM: not installed (pip install '.[gtsam]')", float("nan"), 0, float("nan"), ""))
     return rows
 
 
@@ -199,22 +257,41 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--loops", type=int, default=5, help="relaxation sweeps per frame [5]")
     parser.add_argument("--repeat", type=int, default=7, help="timing repeats, best taken [7]")
     parser.add_argument("--solve-nodes", type=int, default=20000, help="nodes of the final-solve graph [20000]")
+    parser.add_argument("--seeds", default="2,3,4,5", help="more seeds of the final-solve graph for the spread "
+                        "(comma-separated; empty: none) [2,3,4,5]")
+    parser.add_argument("--spread-nodes", default="5000,40000", help="more sizes for the spread, seed 1 "
+                        "(comma-separated; empty: none) [5000,40000]")
+    parser.add_argument("--gtsam-gnc", action="store_true", help="also GTSAM's GNC (minutes at 20,000 nodes)")
     args = parser.parse_args(argv)
-    rows = [measure(int(n), args.loops, args.repeat) for n in args.nodes.split(",")]
+    rows = [measure(int(n), args.loops, args.repeat) for n in args.nodes.split(",") if n]
     print(f"experience map, per frame ({args.loops} relaxation sweeps, best of {args.repeat})")
     print(f"{'nodes':>7} {'links':>7} {'score us':>9} {'relax ms':>9} {'ns/link/sweep':>14} "
           f"{'step ms':>8} {'snapshot ms':>12}")
     for r in rows:
         print(f"{r['nodes']:>7d} {r['links']:>7d} {r['score_us']:>9.1f} {r['relax_ms']:>9.3f} "
               f"{r['ns_per_link_sweep']:>14.1f} {r['step_ms']:>8.3f} {r['snapshot_ms']:>12.2f}")
-    solve = measure_solve(args.solve_nodes)
-    print(f"\nfinal solve, {args.solve_nodes} nodes, laps of 1,000 nodes, a closure per 20 nodes (5 % outliers)")
-    print(f"{'solver':<58} {'s':>7} {'iter':>5} {'RMSE vs truth':>14}")
-    for name, sec, it, err in solve:
-        if np.isnan(sec):
+    solve = measure_solve(args.solve_nodes, 1, gnc=args.gtsam_gnc)
+    print(f"\nfinal solve, {args.solve_nodes} nodes, laps of 1,000 nodes, a closure per 20 nodes (5 % outliers), "
+          "seed 1")
+    print(f"{'solver':<56} {'s':>7} {'iter':>5} {'RMSE vs truth':>14}  planted outliers rejected, true kept")
+    for name, sec, it, err, verdict in solve:
+        if name.startswith("start"):
+            print(f"{name:<56} {'':>7} {'':>5} {err:>14.3f}")
+        elif np.isnan(sec):
             print(name)
         else:
-            print(f"{name:<58} {sec:>7.2f} {it:>5d} {err:>14.3f}")
+            print(f"  {name:<54} {sec:>7.2f} {it:>5d} {err:>14.3f}  {verdict}")
+    cases = [(args.solve_nodes, int(s)) for s in args.seeds.split(",") if s]
+    cases += [(int(n), 1) for n in args.spread_nodes.split(",") if n]
+    if cases:
+        print("\nspread, from the perturbed truth: default solve (s, RMSE, verdict) | true closures only | GTSAM LM")
+        print(f"{'nodes':>6} {'seed':>4} {'s':>6} {'RMSE':>7} {'verdict':>22} | {'RMSE':>7} | {'s':>6} {'RMSE':>7}")
+    for n, seed in cases:
+        r = measure_solve(n, seed, starts=("perturbed truth",))
+        ours, ref = r[1], r[3]
+        gt = next((x for x in r if x[0].startswith("GTSAM 4.3")), None)
+        tail = f"{gt[1]:>6.2f} {gt[3]:>7.3f}" if gt else "   --      --"
+        print(f"{n:>6d} {seed:>4d} {ours[1]:>6.2f} {ours[3]:>7.3f} {ours[4]:>22} | {ref[3]:>7.3f} | {tail}", flush=True)
     return 0
 
 
