@@ -115,8 +115,9 @@ def solve_graph(n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarr
         outlier.append(False)
     for i in range(lap, n, 20):
         bad = rng.uniform() < 0.05
-        j = i - lap + (int(rng.integers(30, 300)) * (1 if rng.uniform() < 0.5 else -1) if bad else 0)
-        j = min(max(j, 0), i - 30)
+        off = int(rng.integers(30, 300)) * (1 if rng.uniform() < 0.5 else -1) if bad else 0
+        # An outlier before the first node goes the other way (clamped to node 0 it would be the true place).
+        j = min(i - lap + (off if i - lap + off >= 0 else -off), i - 30)
         # A closure claims the pose one lap earlier; an outlier makes the same claim about the wrong node.
         rel = truth[:, i - lap] - truth[:, i]
         c, s = np.cos(truth[3, i]), np.sin(truth[3, i])
