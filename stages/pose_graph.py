@@ -342,7 +342,10 @@ def optimise(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray,
         last = i == len(kinds) - 1
         # The linear start is kept only where it lowers the robust cost (a map already near its optimum, as
         # in the online solves, may be better than the decoupled fit).
-        lin = _linear_start(p, x, noise.kernel, kind, rounds=2 if i == 0 else 1, yaw=i == 0)
+        try:
+            lin = _linear_start(p, x, noise.kernel, kind, rounds=2 if i == 0 else 1, yaw=i == 0)
+        except RuntimeError:  # a Laplacian without a path to node 0 (a part of the graph held by nothing)
+            lin = x
         if p.evaluate(lin, noise.kernel, kind)[0] < p.evaluate(x, noise.kernel, kind)[0]:
             x = lin
         x, it = _levenberg_marquardt(p, x, noise.kernel, kind, iterations, tol, ftol if last else _FIRST_FTOL)
