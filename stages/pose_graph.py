@@ -28,14 +28,19 @@ Solver, each kernel in turn:
 1. A linear start, yaw first (the LAGO idea, Carlone et al. 2014): with each link's kernel weight at the
    given poses, the yaws are the weighted least-squares fit of the links' facings (wrapped against the
    given poses), then x, y, z the weighted least-squares fit of the offsets the links predict from those
-   yaws: sparse graph-Laplacian systems in n unknowns, two rounds (weights re-evaluated in between).
+   yaws: sparse graph-Laplacian systems in n unknowns, two rounds (weights re-evaluated in between). For
+   the second kernel only the positions are refitted (one round, the Cauchy optimum's yaws kept: a
+   yaw-only refit there can throw a true closure out of Geman-McClure's basin, seen on carpark-twin s2).
+   The start is kept only if it lowers the robust cost (an online map near its optimum may be better).
 2. Levenberg-Marquardt on all of (x, y, yaw) jointly and z (its block of the normal equations is
    separate: no residual mixes z with the others), with the kernel's second-order term in the curvature
    (Triggs et al. 2000; clamped so each link's curvature along its residual stays >= 0): plain IRLS
    overstates the curvature of a link whose weight is changing and converges only linearly. A step is
    accepted when it lowers the robust cost, with the damping set by the ratio of actual to predicted
-   reduction (raised when below 0.25, dropped when above 0.75); the kernel is converged when an
-   accepted step lowers the cost by less than ``ftol`` relative or moves no unknown more than ``tol``.
+   reduction (raised when below 0.25, dropped when above 0.75; a half and a quarter step are tried before
+   refactorising, since damping slows exactly the weakly held modes a large map moves along); the
+   kernel is converged when an undamped step lowers the cost by less than ``ftol`` relative or moves no
+   unknown more than ``tol``.
 
 The normal equations are assembled from arrays over all links at once (per-link 3 x 3 blocks, no Python
 loop over nodes or links), in a fill-reducing node order found once per solve (minimum degree on the
