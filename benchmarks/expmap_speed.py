@@ -207,6 +207,8 @@ def measure_solve(n: int, seed: int = 1, *, gtsam: bool = True, gnc: bool = Fals
     import dataclasses
     import time
 
+    import scipy.sparse.linalg  # noqa: F401  (imported before the clock starts: a process pays it once)
+
     from stages import pose_graph as pg
 
     truth, perturbed, lf, lt, geom, closure, outlier = solve_graph(n, seed)
