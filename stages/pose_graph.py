@@ -168,18 +168,21 @@ class _Problem:
         # Scalar (n x n) Laplacian pattern: entries aa, ab, ba, bb of every link.
         rows, cols = np.r_[ra, ra, rb, rb], np.r_[ra, rb, ra, rb]
         self.keep1 = (rows != self.rank[0]) & (cols != self.rank[0])
-        self.rows1, self.cols1 = rows[self.keep1], cols[self.keep1]
+        self.scalar = _Assembly(rows[self.keep1], cols[self.keep1], n)
         # (x, y, yaw) pattern: 3 x 3 blocks aa, ab, ba, bb of every link.
-        ia, ib = 3 * ra[:, None] + np.arange(3), 3 * rb[:, None] + np.arange(3)
+        ia = (3 * ra[:, None] + np.arange(3)).astype(np.int32)
+        ib = (3 * rb[:, None] + np.arange(3)).astype(np.int32)
         self.ia, self.ib = ia, ib
         rows3, cols3 = [], []
         for i, j in ((ia, ia), (ia, ib), (ib, ia), (ib, ib)):
             rows3.append(np.broadcast_to(i[:, :, None], (self.k, 3, 3)).ravel())
             cols3.append(np.broadcast_to(j[:, None, :], (self.k, 3, 3)).ravel())
         r3, c3 = np.concatenate(rows3), np.concatenate(cols3)
+        del rows3, cols3
         held = 3 * self.rank[0]
         self.keep3 = ((r3 < held) | (r3 >= held + 3)) & ((c3 < held) | (c3 >= held + 3))
-        self.rows3, self.cols3 = r3[self.keep3], c3[self.keep3]
+        self.block = _Assembly(r3[self.keep3], c3[self.keep3], 3 * n)
+        del r3, c3
 
     def evaluate(self, x: np.ndarray, width: float, kind: str) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """Robust cost, whitened residuals (4, k), rho' and rho'' at poses ``x``."""
@@ -193,13 +196,35 @@ class _Problem:
 
         vals = np.r_[w, -w, -w, w][self.keep1]
         held = sparse.csc_matrix(([1.0], ([self.rank[0]], [self.rank[0]])), shape=(self.n, self.n))
-        return sparse.csc_matrix((vals, (self.rows1, self.cols1)), shape=(self.n, self.n)) + held
+        return self.scalar.matrix(vals) + held
 
     def incidence(self, v: np.ndarray) -> np.ndarray:
         """Per node (in node order), the sum of ``v`` over its links as to-node minus as from-node; 0 at node 0."""
         out = np.bincount(self.rb, v, self.n) - np.bincount(self.ra, v, self.n)
         out[self.rank[0]] = 0.0
         return out
+
+
+class _Assembly:
+    """Sums values given per (row, col) entry, duplicates included, straight into a CSC matrix of a fixed
+    pattern: the sort and the duplicate boundaries are found once per solve, not in every iteration
+    (scipy's COO route re-sorts and allocates several index copies each time)."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, size: int) -> None:
+        self.order = np.lexsort((rows, cols))
+        r, c = rows[self.order], cols[self.order]
+        first = np.ones(len(r), dtype=bool)
+        first[1:] = (r[1:] != r[:-1]) | (c[1:] != c[:-1])
+        self.starts = np.flatnonzero(first)
+        self.indices = r[self.starts].astype(np.int32)
+        self.indptr = np.searchsorted(c[self.starts], np.arange(size + 1)).astype(np.int32)
+        self.size = size
+
+    def matrix(self, vals: np.ndarray) -> object:
+        from scipy import sparse
+
+        data = np.add.reduceat(vals[self.order], self.starts) if len(self.starts) else np.zeros(0)
+        return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
 
 
 def _lu(a: object, order: bool = False) -> object:
@@ -270,7 +295,7 @@ def _levenberg_marquardt(p: _Problem, x: np.ndarray, width: float, kind: str, it
         jat, jbt = ja.transpose(0, 2, 1), jb.transpose(0, 2, 1)
         hab = jat @ cb
         vals = np.concatenate([(jat @ ca).ravel(), hab.ravel(), hab.transpose(0, 2, 1).ravel(), (jbt @ cb).ravel()])
-        h = sparse.csc_matrix((vals[p.keep3], (p.rows3, p.cols3)), shape=(3 * n, 3 * n))
+        h = p.block.matrix(vals[p.keep3])
         gl = r1[:, None] * u3
         g = (np.bincount(p.ia.ravel(), np.einsum("kij,ki->kj", ja, gl).ravel(), 3 * n)
              + np.bincount(p.ib.ravel(), np.einsum("kij,ki->kj", jb, gl).ravel(), 3 * n))
