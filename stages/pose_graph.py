@@ -167,8 +167,7 @@ class _Problem:
         self.ra, self.rb = ra, rb
         # Scalar (n x n) Laplacian pattern: entries aa, ab, ba, bb of every link.
         rows, cols = np.r_[ra, ra, rb, rb], np.r_[ra, rb, ra, rb]
-        self.keep1 = (rows != self.rank[0]) & (cols != self.rank[0])
-        self.scalar = _Assembly(rows[self.keep1], cols[self.keep1], n)
+        self.scalar = _Assembly(rows, cols, (rows != self.rank[0]) & (cols != self.rank[0]), n)
         # (x, y, yaw) pattern: 3 x 3 blocks aa, ab, ba, bb of every link.
         ia = (3 * ra[:, None] + np.arange(3)).astype(np.int32)
         ib = (3 * rb[:, None] + np.arange(3)).astype(np.int32)
@@ -180,8 +179,8 @@ class _Problem:
         r3, c3 = np.concatenate(rows3), np.concatenate(cols3)
         del rows3, cols3
         held = 3 * self.rank[0]
-        self.keep3 = ((r3 < held) | (r3 >= held + 3)) & ((c3 < held) | (c3 >= held + 3))
-        self.block = _Assembly(r3[self.keep3], c3[self.keep3], 3 * n)
+        keep3 = ((r3 < held) | (r3 >= held + 3)) & ((c3 < held) | (c3 >= held + 3))
+        self.block = _Assembly(r3, c3, keep3, 3 * n)
         del r3, c3
 
     def evaluate(self, x: np.ndarray, width: float, kind: str) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -190,13 +189,15 @@ class _Problem:
         r0, r1, r2 = kernel_terms(np.sum(u * u, axis=0), self.closure, width, kind)
         return float(np.sum(r0)), u, r1, r2
 
-    def laplacian(self, w: np.ndarray) -> object:
-        """The n x n weighted graph Laplacian (link weights ``w``) in node order, node 0 held (identity row)."""
-        from scipy import sparse
+    def laplacian_data(self, w: np.ndarray) -> np.ndarray:
+        """The data of the n x n weighted graph Laplacian (link weights ``w``) in node order (the pattern
+        of ``scalar``), node 0 held (identity row)."""
+        data = self.scalar.data(np.r_[w, -w, -w, w])
+        data[self.scalar.diag[self.rank[0]]] += 1.0
+        return data
 
-        vals = np.r_[w, -w, -w, w][self.keep1]
-        held = sparse.csc_matrix(([1.0], ([self.rank[0]], [self.rank[0]])), shape=(self.n, self.n))
-        return self.scalar.matrix(vals) + held
+    def laplacian(self, w: np.ndarray) -> object:
+        return self.scalar.matrix(self.laplacian_data(w))
 
     def incidence(self, v: np.ndarray) -> np.ndarray:
         """Per node (in node order), the sum of ``v`` over its links as to-node minus as from-node; 0 at node 0."""
@@ -206,24 +207,40 @@ class _Problem:
 
 
 class _Assembly:
-    """Sums values given per (row, col) entry, duplicates included, straight into a CSC matrix of a fixed
-    pattern: the sort and the duplicate boundaries are found once per solve, not in every iteration
-    (scipy's COO route re-sorts and allocates several index copies each time)."""
+    """Sums values given per (row, col) entry, duplicates included, straight into the data of a CSC
+    matrix of a fixed pattern (every diagonal entry included): the pattern and each entry's slot are found
+    once per solve, and an iteration then costs one ``bincount`` (scipy's COO route re-sorts and copies
+    the indices every time). The solve runs after every accepted closure, so its working set matters."""
 
-    def __init__(self, rows: np.ndarray, cols: np.ndarray, size: int) -> None:
-        self.order = np.lexsort((rows, cols))
-        r, c = rows[self.order], cols[self.order]
-        first = np.ones(len(r), dtype=bool)
-        first[1:] = (r[1:] != r[:-1]) | (c[1:] != c[:-1])
-        self.starts = np.flatnonzero(first)
-        self.indices = r[self.starts].astype(np.int32)
-        self.indptr = np.searchsorted(c[self.starts], np.arange(size + 1)).astype(np.int32)
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, keep: np.ndarray, size: int) -> None:
+        # rows, cols: of every value the caller will pass; keep: which of them belong in the matrix.
+        kept = int(np.count_nonzero(keep))
+        diagonal = np.arange(size, dtype=np.int32)
+        r = np.concatenate([rows[keep].astype(np.int32), diagonal])
+        c = np.concatenate([cols[keep].astype(np.int32), diagonal])
+        order = np.lexsort((r, c))
+        rs, cs = r[order], c[order]
+        del r, c
+        first = np.ones(len(rs), dtype=bool)
+        first[1:] = (rs[1:] != rs[:-1]) | (cs[1:] != cs[:-1])
+        slot = np.empty(len(rs), dtype=np.int32)
+        slot[order] = np.cumsum(first, dtype=np.int32) - 1
+        del order
+        self.nnz = int(np.count_nonzero(first))
+        self.pos = np.full(len(rows), self.nnz, dtype=np.intp)  # dropped values land in a spare slot
+        self.pos[keep] = slot[:kept]
+        self.diag = slot[kept:]
+        starts = np.flatnonzero(first)
+        self.indices = rs[starts].astype(np.int32)
+        self.indptr = np.searchsorted(cs[starts], np.arange(size + 1)).astype(np.int32)
         self.size = size
 
-    def matrix(self, vals: np.ndarray) -> object:
+    def data(self, vals: np.ndarray) -> np.ndarray:
+        return np.bincount(self.pos, weights=vals, minlength=self.nnz + 1)[: self.nnz]
+
+    def matrix(self, data: np.ndarray) -> object:
         from scipy import sparse
 
-        data = np.add.reduceat(vals[self.order], self.starts) if len(self.starts) else np.zeros(0)
         return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
 
 
@@ -265,7 +282,6 @@ def _linear_start(p: _Problem, x: np.ndarray, width: float, kind: str, rounds: i
 def _levenberg_marquardt(p: _Problem, x: np.ndarray, width: float, kind: str, iterations: int, tol: float,
                          ftol: float) -> tuple[np.ndarray, int]:
     """Module docstring, step 2; returns the poses and the iterations taken."""
-    from scipy import sparse
 
     n, k = p.n, p.k
     f, u, r1, r2 = p.evaluate(x, width, kind)
@@ -278,41 +294,60 @@ def _levenberg_marquardt(p: _Problem, x: np.ndarray, width: float, kind: str, it
         pa, pb = np.take(x, p.lf, axis=1), np.take(x, p.lt, axis=1)
         c, s = np.cos(pa[3]), np.sin(pa[3])
         dx, dy = pb[0] - pa[0], pb[1] - pa[1]
-        zero, one = np.zeros(k), np.ones(k)
-        # Whitened Jacobians of (r_x, r_y, r_yaw) by (x, y, yaw) of the from- and to-node, (k, 3, 3).
-        ja = np.stack([np.stack([-c, -s, -s * dx + c * dy]), np.stack([s, -c, -c * dx - s * dy]),
-                       np.stack([zero, zero, -one])]).transpose(2, 0, 1)
-        jb = np.stack([np.stack([c, s, zero]), np.stack([-s, c, zero]), np.stack([zero, zero, one])]).transpose(2, 0, 1)
-        root3 = p.root[sel].T[:, :, None]
-        ja, jb = ja * root3, jb * root3
+        # Whitened Jacobians of (r_x, r_y, r_yaw) by (x, y, yaw) of the from- and to-node, (k, 3, 3),
+        # filled in place: the map's solve runs after every accepted closure, so its working set is kept
+        # small (a 20,000-frame run's peak memory is these temporaries).
+        root3 = p.root[sel].T
+        ja, jb = np.zeros((k, 3, 3)), np.zeros((k, 3, 3))
+        ja[:, 0, 0], ja[:, 0, 1], ja[:, 0, 2] = -c, -s, c * dy - s * dx
+        ja[:, 1, 0], ja[:, 1, 1], ja[:, 1, 2] = s, -c, -c * dx - s * dy
+        ja[:, 2, 2] = -1.0
+        jb[:, 0, 0], jb[:, 0, 1] = c, s
+        jb[:, 1, 0], jb[:, 1, 1] = -s, c
+        jb[:, 2, 2] = 1.0
+        ja *= root3[:, :, None]
+        jb *= root3[:, :, None]
         u3 = u[sel].T
         # Curvature of rho(|u|^2)/2 in whitened units: rho' I + 2 rho'' u u^T, the second term clamped so
         # no link's curvature along its residual is negative (Triggs' correction; IRLS drops it).
         norm3 = np.sum(u3 * u3, axis=1)
         coef = np.maximum(2.0 * r2, -r1 / np.maximum(norm3, 1e-300))
-        curv = r1[:, None, None] * eye + coef[:, None, None] * (u3[:, :, None] * u3[:, None, :])
-        ca, cb = curv @ ja, curv @ jb
+        curv = u3[:, :, None] * u3[:, None, :]
+        curv *= coef[:, None, None]
+        curv += r1[:, None, None] * eye
+        vals = np.empty((4, k, 3, 3))
         jat, jbt = ja.transpose(0, 2, 1), jb.transpose(0, 2, 1)
-        hab = jat @ cb
-        vals = np.concatenate([(jat @ ca).ravel(), hab.ravel(), hab.transpose(0, 2, 1).ravel(), (jbt @ cb).ravel()])
-        h = p.block.matrix(vals[p.keep3])
+        ca = curv @ ja
+        np.matmul(jat, ca, out=vals[0])
+        np.matmul(curv, jb, out=ca)
+        np.matmul(jat, ca, out=vals[1])
+        vals[2] = vals[1].transpose(0, 2, 1)  # ba is ab transposed (exactly: the system stays symmetric)
+        np.matmul(jbt, ca, out=vals[3])
+        del ca, curv
+        hdata = p.block.data(vals.reshape(-1))
+        del vals
         gl = r1[:, None] * u3
         g = (np.bincount(p.ia.ravel(), np.einsum("kij,ki->kj", ja, gl).ravel(), 3 * n)
              + np.bincount(p.ib.ravel(), np.einsum("kij,ki->kj", jb, gl).ravel(), 3 * n))
         held = 3 * p.rank[0]
         g[held:held + 3] = 0.0
-        hd = np.zeros(3 * n)
-        hd[held:held + 3] = 1.0
-        h = h + sparse.diags(hd, format="csc")
+        hdata[p.block.diag[held:held + 3]] += 1.0
+        h = p.block.matrix(hdata)
         # z: its own block (r_z depends on z alone), the same clamped curvature.
         az = np.maximum(r1 + 2.0 * r2 * u[2] * u[2], 0.0) * p.info[2]
-        hz = p.laplacian(az)
+        hzdata = p.laplacian_data(az)
+        hz = p.scalar.matrix(hzdata)
         gz = p.incidence(r1 * p.root[2] * u[2])
-        diag, diagz = np.maximum(h.diagonal(), 1e-12), np.maximum(hz.diagonal(), 1e-12)
+        diag = np.maximum(hdata[p.block.diag], 1e-12)
+        diagz = np.maximum(hzdata[p.scalar.diag], 1e-12)
         while True:
             try:
-                step = -_lu((h + sparse.diags(lam * diag, format="csc")).tocsc()).solve(g)
-                stepz = -_lu((hz + sparse.diags(lam * diagz, format="csc")).tocsc()).solve(gz)
+                damped, dampedz = hdata.copy(), hzdata.copy()
+                damped[p.block.diag] += lam * diag
+                dampedz[p.scalar.diag] += lam * diagz
+                step = -_lu(p.block.matrix(damped)).solve(g)
+                stepz = -_lu(p.scalar.matrix(dampedz)).solve(gz)
+                del damped, dampedz
             except RuntimeError:  # singular without damping (a node held by nothing): damp and retry
                 lam = max(4.0 * lam, 1e-6)
                 continue
