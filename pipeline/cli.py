@@ -65,8 +65,12 @@ def _cv_one_thread() -> None:
 
 
 def _warn_recovery(rec: Any) -> None:
-    """Say once what was incomplete or damaged in a recording's chain (damage found while reading is
-    said when this is called again after the read)."""
+    """Say once how the chain was found (``Recording.notes``) and what was incomplete or damaged in it
+    (damage found while reading is said when this is called again after the read)."""
+    if not getattr(rec, "_said_notes", False):
+        for note in rec.notes:
+            click.echo(f"note: {note}", err=True)
+        rec._said_notes = True
     text = rec.recovery
     said = getattr(rec, "_said_recovery", None)
     if text and text != said:

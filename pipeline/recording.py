@@ -24,7 +24,6 @@ import io
 import json
 import os
 import struct
-import sys
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -448,16 +447,6 @@ def _parent_mismatch(where: Path, link: dict[str, str]) -> tuple[str, str]:
     return "", sha
 
 
-_NOTED: set[str] = set()
-
-
-def _note_once(text: str) -> None:
-    """One line on stderr, once per process (a command may open a recording more than once)."""
-    if text not in _NOTED:
-        _NOTED.add(text)
-        print(text, file=sys.stderr)
-
-
 def _recorded_absolute(link: dict[str, str]) -> Path | None:
     """The parent's absolute path when the child was made (``abspath``; older children: ``path`` if
     it was given absolute)."""
@@ -474,7 +463,8 @@ class Recording:
     ``channels`` and ``messages`` are the union of the chain (the child's channels win); ``metadata``
     is the child's own (a run copies its parent's provenance records); ``attachments`` are the chain's,
     the child's winning by name. ``parent`` points a layered child at a moved parent. ``recovery`` is a
-    warning when any file of the chain was incomplete or damaged.
+    warning when any file of the chain was incomplete or damaged; ``notes`` say how the chain was found
+    when that was not as recorded (a parent read from its recorded absolute path). Commands say both.
     """
 
     def __init__(self, path: Path, *, parent: Path | None = None, strict: bool = False) -> None:
@@ -484,6 +474,7 @@ class Recording:
         self.metadata: dict[str, dict[str, str]] = self.file.metadata
         self.parent: Recording | None = None
         self.inherited: set[str] = set()
+        self._notes: list[str] = []
         link = self.metadata.get(PARENT, {})
         if link.get("layered") == "1":
             self.parent = self._open_parent(link, parent)
@@ -515,8 +506,8 @@ class Recording:
             if recorded is not None and recorded != where.absolute():
                 again, recorded_sha = _parent_mismatch(recorded, link)
                 if not again:
-                    _note_once(f"note: {self.path}: its parent is not at {where}; reading {recorded}, its "
-                               f"recorded absolute path (same size and sha256)")
+                    self._notes.append(f"{self.path}: its parent is not at {where}; reading {recorded}, its "
+                                       f"recorded absolute path (same size and sha256)")
                     problem, where, sha = "", recorded, recorded_sha
         if problem == "missing":
             raise PipelineError(f"{self.path}: its parent recording {shown} is missing{hint}")
@@ -536,6 +527,11 @@ class Recording:
 
     def chain_paths(self) -> list[Path]:
         return [r.path for r in self.chain()]
+
+    @property
+    def notes(self) -> list[str]:
+        """How the chain was found where that differs from the record, child first (one line each)."""
+        return [n for r in self.chain() for n in r._notes]
 
     @property
     def layered(self) -> bool:

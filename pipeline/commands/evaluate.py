@@ -217,6 +217,8 @@ def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None,
     exports: list[tuple[str, Any]] = []
     for index, (path, stem) in enumerate(zip(runs, _unique_stems(runs))):
         rec = Recording(path)
+        for note in rec.notes:
+            click.echo(f"note: {note}", err=True)
         if rec.recovery:
             click.echo(f"warning: {rec.recovery}", err=True)
         found = tj.run_trajectories(rec)

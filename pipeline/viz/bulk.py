@@ -71,6 +71,8 @@ def paint_recordings(paths: list[Path], stream: Stream, warn: Any = None) -> Vie
     started = time.perf_counter()
     opened = [Recording(p) for p in paths]
     for rec in opened:
+        for note in rec.notes if warn is not None else ():
+            warn(note)
         if rec.recovery and warn is not None:
             warn(rec.recovery)
     labels = labels_for(paths)
