@@ -234,10 +234,7 @@ class PosePainter(Painter):
     def paint(self, frames: np.ndarray, times: np.ndarray, msgs: Sequence[PoseInFrame]) -> list[Paint]:
         if self.track is not None:
             self.track.add(frames, msgs)
-        pos = np.array([(m.pose.position.x, m.pose.position.y, m.pose.position.z) for m in msgs], dtype=np.float64)
-        q = np.array([(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
-                      for m in msgs], dtype=np.float64)
-        q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+        pos, q = _poses(msgs)
         to_odom, facing = FRAMES.get(msgs[0].frame_id, _ODOM)
         fwd = _rotate(q, facing) @ to_odom.T
         pos = pos @ to_odom.T
@@ -397,6 +394,15 @@ class VtPainter(Painter):
                         ((66, 135, 245), (60, 180, 75), (230, 25, 75)))]
 
 
+def _poses(msgs: Sequence[PoseInFrame]) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 3) and unit quaternions (N, 4, x y z w) of pose messages."""
+    pos = np.array([(m.pose.position.x, m.pose.position.y, m.pose.position.z) for m in msgs], dtype=np.float64)
+    q = np.array([(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
+                  for m in msgs], dtype=np.float64)
+    q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    return pos, q
+
+
 class GroundTruthTrack:
     """Ground-truth positions and forward axes by frame, gathered from the ground-truth pose channel as it
     is painted, so that the graph painter can tell true closures from false ones (``pipeline eval``'s
@@ -412,10 +418,7 @@ class GroundTruthTrack:
     def add(self, frames: np.ndarray, msgs: Sequence[PoseInFrame]) -> None:
         if not len(msgs):
             return
-        pos = np.array([(m.pose.position.x, m.pose.position.y, m.pose.position.z) for m in msgs], dtype=np.float64)
-        q = np.array([(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
-                      for m in msgs], dtype=np.float64)
-        q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+        pos, q = _poses(msgs)
         self._frames.append(np.asarray(frames, dtype=np.int64))
         self._xyz.append(pos)
         self._fwd.append(_rotate(q, FRAMES.get(msgs[0].frame_id, _ODOM)[1]))
