@@ -118,10 +118,13 @@ class ExpmapParams:
     """Verify place matches before they close a loop (module docstring, "Verification"); false: the
     paper's matching rules (eq. 14 alone, or NeuroSLAM's template gating)."""
 
-    near_xy: float = 1.0
+    near_xy: float = 0.5
     """A matched node within this of the map's current pose (VO units) is the same place without further
     checks (re-entering a place the map already agrees on); farther ones need verification. Also the
-    largest spacing of nodes created while the cells or template stay on one node."""
+    largest spacing of nodes created while the cells or template stay on one node. 0.5: the scanline VO's
+    units per metre range over 0.7-2.7 between routes and between straights and turns, and at 1 unit a
+    3 m wide corridor ring with a door every 4 m re-entered nodes one door off (93 of 149 closures false,
+    README "Where the map falls short")."""
 
     near_yaw_deg: float = 20.0
     """Largest yaw difference (degrees) for a matched node to count as near (``near_xy``)."""

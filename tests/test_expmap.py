@@ -266,7 +266,7 @@ def test_without_loop_closure_the_map_is_the_odometry(verify: bool) -> None:
     pair = _pairwise_scores(g.cells[:, : g.num_nodes], ExpmapParams(threshold=2.0))
     if verify:
         hops = np.hypot(*np.diff(g.pose[:2, : g.num_nodes], axis=1))
-        assert hops.max() <= 1.0 + 0.4 + 1e-9  # near_xy plus one frame's step
+        assert hops.max() <= ExpmapParams().near_xy + 0.4 + 1e-9  # near_xy plus one frame's step
     else:
         assert pair[np.triu_indices(g.num_nodes, 1)].min() >= 2.0
 

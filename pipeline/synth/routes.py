@@ -448,5 +448,19 @@ def _corridor_twice() -> RouteSpec:
         description="the corridor ring (a door every 4 m: repeated segments) walked twice round and on")
 
 
+def _corridor_ring() -> RouteSpec:
+    r = 1.5
+    turn = Arc(r, 90.0)
+    long_side, short_side = 74.0, 26.0
+    lead = 6.0 - 2 * r  # the start is 6 m along the south side, 3 m past the end of the corner
+    lap: list[Piece] = [Line(long_side - lead), turn, Line(short_side), turn, Line(long_side), turn, Line(short_side),
+                        turn, Line(lead)]
+    return RouteSpec(
+        name="corridor-ring", start=(6.0, r, 0.0), pieces=tuple(lap + lap), eye_height=1.6, cruise=0.18,
+        max_yaw_deg=3.5, accel=0.01, overlap_frames=60,
+        description="a building-sized corridor ring (3 m wide, 209 m round, a door every 4 m) walked twice "
+                    "round and on")
+
+
 ROUTES: dict[str, RouteSpec] = {spec.name: spec for spec in (_carpark(), _corridor(), _figure8(), _carpark_twin(),
-                                                              _corridor_twice())}
+                                                              _corridor_twice(), _corridor_ring())}

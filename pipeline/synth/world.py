@@ -513,9 +513,18 @@ def _corridor_twice_plan() -> _Plan:
     return dataclasses.replace(_corridor_plan(), name="corridor-twice")
 
 
+def _corridor_ring_plan() -> _Plan:
+    # A building-sized ring (80 x 32 m outside, 3 m wide): a straight of 74 m shows the same door 18 times.
+    views = ("ring",)
+    walls = _box(0.0, 0.0, 80.0, 32.0, views, "corridor", 0) + _box(3.0, 3.0, 77.0, 29.0, views, "corridor", 0)
+    return _Plan(name="corridor-ring", floors=(0.0,), ceiling=2.5, bounds=(-1.0, 81.0, -1.0, 33.0), views=views,
+                 view_deck=(0,), regions=(), deck_views=("ring",), walls=tuple(walls),
+                 floor_fn=_corridor_floor, ceiling_fn=_corridor_ceiling, contrast=0.17)
+
+
 PLANS: dict[str, Callable[[], _Plan]] = {"carpark": _carpark_plan, "corridor": _corridor_plan,
                                          "figure8": _figure8_plan, "carpark-twin": _carpark_twin_plan,
-                                         "corridor-twice": _corridor_twice_plan}
+                                         "corridor-twice": _corridor_twice_plan, "corridor-ring": _corridor_ring_plan}
 
 
 def _twin_decks(plan: _Plan, atlas: np.ndarray, z: np.ndarray, col0: np.ndarray, cols: np.ndarray) -> None:
