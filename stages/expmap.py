@@ -202,6 +202,12 @@ class ExpmapParams:
     odo_turn: float = 0.1
     """Pose graph: odometric yaw noise from turning, radians per sqrt(radian) turned."""
 
+    odo_climb_yaw: float = 0.5
+    """Pose graph: odometric yaw noise from climbing, radians per sqrt(VO unit) of height change. On ramps
+    the scanline VO's yaw drifts (the carpark's two 16 m ramp straights: 35-42 degrees against 0.7 true,
+    0.37 degrees per frame against 0.02 on the decks), so the solve turns the map there rather than on the
+    decks: the carpark's map goes from 0.73 to 0.63 x its VO (seed 1). Saturates above 0.5."""
+
     closure_xy: float = 0.3
     """Pose graph: extra translation noise of a place-match link, VO units."""
 
@@ -250,7 +256,7 @@ class ExpmapParams:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         for name in ("near_xy", "near_yaw_deg", "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop",
                      "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate",
-                     "odo_xy", "odo_yaw", "odo_turn", "closure_xy", "closure_yaw", "kernel"):
+                     "odo_xy", "odo_yaw", "odo_turn", "odo_climb_yaw", "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -263,7 +269,7 @@ class ExpmapParams:
     def noise(self) -> pg.LinkNoise:
         """The pose graph's link noise model from these parameters."""
         return pg.LinkNoise(xy_per_sqrt_unit=self.odo_xy, z_per_sqrt_unit=self.odo_xy,
-                            yaw_per_sqrt_unit=self.odo_yaw, yaw_per_sqrt_rad=self.odo_turn, closure_xy=self.closure_xy,
+                            yaw_per_sqrt_unit=self.odo_yaw, yaw_per_sqrt_rad=self.odo_turn, yaw_per_sqrt_climb=self.odo_climb_yaw, closure_xy=self.closure_xy,
                             closure_yaw=self.closure_yaw, kernel=self.kernel,
                             redescend=self.redescend)
 

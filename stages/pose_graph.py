@@ -80,6 +80,10 @@ class LinkNoise:
     """Yaw noise from turning, radians per sqrt(radian) turned: a VO's turn-rate gain error puts its yaw
     error into the turns, so the solve bends the map there rather than along the straights."""
 
+    yaw_per_sqrt_climb: float = 0.0
+    """Yaw noise from climbing, radians per sqrt(VO unit) of height change: a scanline VO's yaw drifts on
+    ramps (the scene slides through the profile), so the solve turns the map there."""
+
     floor_units: float = 0.1
     """Length added to every link's before scaling, VO units, so a zero-length link keeps a finite weight."""
 
@@ -108,7 +112,8 @@ def link_sigmas(geom: np.ndarray, closure: np.ndarray, noise: LinkNoise) -> np.n
     root = np.sqrt(length)
     sx = noise.xy_per_sqrt_unit * root
     sz = noise.z_per_sqrt_unit * root
-    syaw = np.sqrt(np.square(noise.yaw_per_sqrt_unit) * length + np.square(noise.yaw_per_sqrt_rad) * np.abs(geom[3]))
+    syaw = np.sqrt(np.square(noise.yaw_per_sqrt_unit) * length + np.square(noise.yaw_per_sqrt_rad) * np.abs(geom[3])
+                   + np.square(noise.yaw_per_sqrt_climb) * np.abs(geom[1]))
     sx = np.where(closure, np.hypot(sx, noise.closure_xy), sx)
     syaw = np.where(closure, np.hypot(syaw, noise.closure_yaw), syaw)
     return np.stack([sx, sx, sz, syaw])

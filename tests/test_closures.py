@@ -286,6 +286,40 @@ def test_a_repeated_corridor_closes_at_the_corner_that_sets_it_apart() -> None:
     assert narrow.accepted == 0  # type: ignore[attr-defined]
 
 
+def test_climbing_links_take_the_yaw_correction() -> None:
+    """A square loop whose second side climbs 4 units and fourth side descends them again, the VO's yaw
+    biased by 0.1 rad on each climbing side only. Closed at its start, the solve with yaw noise from
+    climbing (``yaw_per_sqrt_climb``) puts the correction on the climbing sides: their yaw residuals carry
+    nearly all of it and the flat sides keep their measured headings; without it the flat sides share it."""
+    n_side, step = 10, 1.0
+    geom, truth = [], [(0.0, 0.0, 0.0, 0.0)]
+    for side in range(4):
+        dz = (0.4 if side == 1 else -0.4 if side == 3 else 0.0)
+        bias = 0.1 / n_side if side in (1, 3) else 0.0
+        for k in range(n_side):
+            turn = math.pi / 2 if k == n_side - 1 else 0.0
+            geom.append((math.hypot(step, dz), dz, 0.0, turn + bias))
+    geom_a = np.array(geom).T
+    geom_a[0] = step  # d_xy is horizontal
+    n = len(geom)
+    pose = np.zeros((4, n + 1))
+    for i in range(n):
+        a = pose[3, i]
+        pose[:, i + 1] = (pose[0, i] + step * math.cos(a), pose[1, i] + step * math.sin(a), pose[2, i] + geom_a[1, i],
+                          a + geom_a[3, i])
+    lf, lt = np.r_[np.arange(n), n], np.r_[np.arange(1, n + 1), 0]
+    geom_c = np.c_[geom_a, np.zeros(4)]
+    closure = np.r_[np.zeros(n, bool), True]
+    climbing = np.abs(geom_c[1, :n]) > 0
+    share = {}
+    for climb in (0.0, 0.5):
+        noise = pg.LinkNoise(kernel=0.0, yaw_per_sqrt_climb=climb)
+        x, _w, _it = pg.optimise(pose, lf, lt, geom_c, closure, noise, iterations=50, tol=1e-12)
+        r = pg.residuals(x, lf, lt, pg.measurements(geom_c))[3, :n]
+        share[climb] = float(np.sum(r[climbing]) / np.sum(r))
+    assert share[0.5] > 0.9 > 0.6 > share[0.0]
+
+
 def test_the_papers_rule_takes_the_planted_matches() -> None:
     """The same inputs under NeuroSLAM's template gating (verify=false): the plants become false closures,
     so the test above can fail."""
