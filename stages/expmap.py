@@ -126,6 +126,11 @@ class ExpmapParams:
     3 m wide corridor ring with a door every 4 m re-entered nodes one door off (93 of 149 closures false,
     README "Where the map falls short")."""
 
+    near_xy_cells: float = 1.0
+    """``near_xy`` without /vt/match (VO units): cell states match a stretch of nodes, not one view, and
+    the verification of the farther ones would act on evidence the odometry already holds (at 0.5, the
+    no-``vt`` maps of the corridor ring and of the short corridor end 3 % of their path worse than VO)."""
+
     near_yaw_deg: float = 20.0
     """Largest yaw difference (degrees) for a matched node to count as near (``near_xy``)."""
 
@@ -254,7 +259,7 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_yaw_deg", "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop",
+        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop",
                      "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate",
                      "odo_xy", "odo_yaw", "odo_turn", "odo_climb_yaw", "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
@@ -521,7 +526,7 @@ class ExpmapStage:
         dxy = np.hypot(delta[0], delta[1])
         dyaw = np.degrees(np.abs(delta[3]))
         level = np.abs(delta[2]) <= ctx.height_gate
-        near = level & (dxy <= ctx.near_xy) & (dyaw <= ctx.near_yaw_deg)
+        near = level & (dxy <= (ctx.near_xy if vt is not None else ctx.near_xy_cells)) & (dyaw <= ctx.near_yaw_deg)
         if near.any():
             # The same place in the map as it stands: re-enter the nearest such node.
             self._activate(state, int(cand[near][np.argmin(dxy[near])]))

@@ -266,7 +266,7 @@ def test_without_loop_closure_the_map_is_the_odometry(verify: bool) -> None:
     pair = _pairwise_scores(g.cells[:, : g.num_nodes], ExpmapParams(threshold=2.0))
     if verify:
         hops = np.hypot(*np.diff(g.pose[:2, : g.num_nodes], axis=1))
-        assert hops.max() <= ExpmapParams().near_xy + 0.4 + 1e-9  # near_xy plus one frame's step
+        assert hops.max() <= ExpmapParams().near_xy_cells + 0.4 + 1e-9  # near_xy_cells (no vt) plus one step
     else:
         assert pair[np.triu_indices(g.num_nodes, 1)].min() >= 2.0
 
@@ -401,7 +401,7 @@ def test_kitti_map_follows_the_vo_without_spurious_loop_closures(kitti_map: list
     assert final.link_from == tuple(range(final.num_nodes - 1))
     vo_xyz = np.array([(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in vo])
     np.testing.assert_allclose(np.c_[traj.x, traj.y, traj.z], vo_xyz, atol=1e-9)
-    # Nodes whenever the cells move 3 cells or the pose leaves near_xy = 1 VO unit of its node (53 measured;
+    # Nodes whenever the cells move 3 cells or the pose leaves near_xy_cells = 1 VO unit of its node (53 measured;
     # 23 with the paper's rule alone).
     assert 15 <= final.num_nodes <= 80
     # No place matched from far away passed verification.

@@ -9,17 +9,18 @@ import click
 from pipeline.errors import PipelineError
 
 _ROUTES = ("carpark", "corridor", "figure8", "carpark-twin",
-           "corridor-twice", "corridor-ring")  # pipeline.synth.ROUTE_NAMES, kept literal so --help stays instant
+           "corridor-twice", "corridor-ring", "carpark-loops")  # pipeline.synth.ROUTE_NAMES, kept literal so --help stays instant
 
 
 @click.command("synth")
 @click.option("--route", type=click.Choice(_ROUTES), default="carpark", show_default=True,
               help="carpark: two decks, ramps, loops, halts; corridor: a narrow repetitive ring; "
                    "carpark-twin: two identical decks, multi-loop; corridor-twice: the ring twice; "
-                   "corridor-ring: a building-sized ring twice; figure8: a figure-eight in one hall.")
+                   "corridor-ring: a building-sized ring twice; "
+                   "carpark-loops: carpark-twin's loops on decks that differ; figure8: a figure-eight in one hall.")
 @click.option("--frames", type=int, default=None,
               help="Frames to render [default: the whole route: carpark 1299, corridor 691, figure8 493, "
-                   "carpark-twin 1434, corridor-twice 1322, corridor-ring 2523]. "
+                   "carpark-twin 1434, corridor-twice 1322, corridor-ring 2523, carpark-loops 1434]. "
                    "Fewer are the route's first frames; more drive on round the closed route.")
 @click.option("--seed", type=int, default=1, show_default=True, help="Textures and noise (not the route).")
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True,

@@ -15,6 +15,8 @@ Pure numpy; the one Python loop steps frames (a few thousand at most), not pixel
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass, field
 
@@ -440,6 +442,13 @@ def _carpark_twin() -> RouteSpec:
                     "deck 0's loop again")
 
 
+def _carpark_loops() -> RouteSpec:
+    return dataclasses.replace(
+        _carpark_twin(), name="carpark-loops",
+        description="carpark-twin's route (deck 0's loop, deck 1's twice, deck 0's again) through the carpark "
+                    "whose decks differ: the loops revisit, the decks do not alias")
+
+
 def _corridor_twice() -> RouteSpec:
     base = _corridor()
     return RouteSpec(
@@ -463,4 +472,4 @@ def _corridor_ring() -> RouteSpec:
 
 
 ROUTES: dict[str, RouteSpec] = {spec.name: spec for spec in (_carpark(), _corridor(), _figure8(), _carpark_twin(),
-                                                              _corridor_twice(), _corridor_ring())}
+                                                              _corridor_twice(), _corridor_ring(), _carpark_loops())}

@@ -509,6 +509,10 @@ def _carpark_twin_plan() -> _Plan:
     return dataclasses.replace(_carpark_plan(), name="carpark-twin", twin_decks=True)
 
 
+def _carpark_loops_plan() -> _Plan:
+    return dataclasses.replace(_carpark_plan(), name="carpark-loops")
+
+
 def _corridor_twice_plan() -> _Plan:
     return dataclasses.replace(_corridor_plan(), name="corridor-twice")
 
@@ -524,7 +528,8 @@ def _corridor_ring_plan() -> _Plan:
 
 PLANS: dict[str, Callable[[], _Plan]] = {"carpark": _carpark_plan, "corridor": _corridor_plan,
                                          "figure8": _figure8_plan, "carpark-twin": _carpark_twin_plan,
-                                         "corridor-twice": _corridor_twice_plan, "corridor-ring": _corridor_ring_plan}
+                                         "corridor-twice": _corridor_twice_plan, "corridor-ring": _corridor_ring_plan,
+                                         "carpark-loops": _carpark_loops_plan}
 
 
 def _twin_decks(plan: _Plan, atlas: np.ndarray, z: np.ndarray, col0: np.ndarray, cols: np.ndarray) -> None:
