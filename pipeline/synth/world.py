@@ -485,12 +485,19 @@ def _carpark_plan() -> _Plan:
         contrast=0.3)
 
 
-def _corridor_plan() -> _Plan:
+def _ring_plan(name: str, length: float, depth: float, width: float) -> _Plan:
+    """An office corridor ring: the space between a ``length`` x ``depth`` box and one ``width`` inside it
+    (metres), one floor."""
     views = ("ring",)
-    walls = _box(0.0, 0.0, 32.0, 12.0, views, "corridor", 0) + _box(2.4, 2.4, 29.6, 9.6, views, "corridor", 0)
-    return _Plan(name="corridor", floors=(0.0,), ceiling=2.5, bounds=(-1.0, 33.0, -1.0, 13.0), views=views,
+    walls = (_box(0.0, 0.0, length, depth, views, "corridor", 0)
+             + _box(width, width, length - width, depth - width, views, "corridor", 0))
+    return _Plan(name=name, floors=(0.0,), ceiling=2.5, bounds=(-1.0, length + 1.0, -1.0, depth + 1.0), views=views,
                  view_deck=(0,), regions=(), deck_views=("ring",), walls=tuple(walls),
                  floor_fn=_corridor_floor, ceiling_fn=_corridor_ceiling, contrast=0.17)
+
+
+def _corridor_plan() -> _Plan:
+    return _ring_plan("corridor", 32.0, 12.0, 2.4)
 
 
 def _figure8_plan() -> _Plan:
@@ -519,11 +526,7 @@ def _corridor_twice_plan() -> _Plan:
 
 def _corridor_ring_plan() -> _Plan:
     # A building-sized ring (80 x 32 m outside, 3 m wide): a straight of 74 m shows the same door 18 times.
-    views = ("ring",)
-    walls = _box(0.0, 0.0, 80.0, 32.0, views, "corridor", 0) + _box(3.0, 3.0, 77.0, 29.0, views, "corridor", 0)
-    return _Plan(name="corridor-ring", floors=(0.0,), ceiling=2.5, bounds=(-1.0, 81.0, -1.0, 33.0), views=views,
-                 view_deck=(0,), regions=(), deck_views=("ring",), walls=tuple(walls),
-                 floor_fn=_corridor_floor, ceiling_fn=_corridor_ceiling, contrast=0.17)
+    return _ring_plan("corridor-ring", 80.0, 32.0, 3.0)
 
 
 PLANS: dict[str, Callable[[], _Plan]] = {"carpark": _carpark_plan, "corridor": _corridor_plan,
