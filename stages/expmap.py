@@ -123,8 +123,8 @@ class ExpmapParams:
     checks (re-entering a place the map already agrees on); farther ones need verification. Also the
     largest spacing of nodes created while the cells or template stay on one node. 0.5: the scanline VO's
     units per metre range over 0.7-2.7 between routes and between straights and turns, and at 1 unit a
-    3 m wide corridor ring with a door every 4 m re-entered nodes one door off (93 of 149 closures false,
-    README "Where the map falls short")."""
+    3 m wide corridor ring with a door every 4 m re-entered nodes one door off (93 of 149 closures false;
+    README, "Loop closure on several routes")."""
 
     near_xy_cells: float = 1.0
     """``near_xy`` without /vt/match (VO units): cell states match a stretch of nodes, not one view, and
@@ -259,9 +259,10 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop",
-                     "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate",
-                     "odo_xy", "odo_yaw", "odo_turn", "odo_climb_yaw", "closure_xy", "closure_yaw", "kernel"):
+        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "height_gate", "height_rate", "seq_xy",
+                     "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg",
+                     "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_climb_yaw", "closure_xy", "closure_yaw",
+                     "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -274,9 +275,9 @@ class ExpmapParams:
     def noise(self) -> pg.LinkNoise:
         """The pose graph's link noise model from these parameters."""
         return pg.LinkNoise(xy_per_sqrt_unit=self.odo_xy, z_per_sqrt_unit=self.odo_xy,
-                            yaw_per_sqrt_unit=self.odo_yaw, yaw_per_sqrt_rad=self.odo_turn, yaw_per_sqrt_climb=self.odo_climb_yaw, closure_xy=self.closure_xy,
-                            closure_yaw=self.closure_yaw, kernel=self.kernel,
-                            redescend=self.redescend)
+                            yaw_per_sqrt_unit=self.odo_yaw, yaw_per_sqrt_rad=self.odo_turn,
+                            yaw_per_sqrt_climb=self.odo_climb_yaw, closure_xy=self.closure_xy,
+                            closure_yaw=self.closure_yaw, kernel=self.kernel, redescend=self.redescend)
 
 
 @dataclass(frozen=True)
@@ -526,7 +527,8 @@ class ExpmapStage:
         dxy = np.hypot(delta[0], delta[1])
         dyaw = np.degrees(np.abs(delta[3]))
         level = np.abs(delta[2]) <= ctx.height_gate
-        near = level & (dxy <= (ctx.near_xy if vt is not None else ctx.near_xy_cells)) & (dyaw <= ctx.near_yaw_deg)
+        near_xy = ctx.near_xy if vt is not None else ctx.near_xy_cells
+        near = level & (dxy <= near_xy) & (dyaw <= ctx.near_yaw_deg)
         if near.any():
             # The same place in the map as it stands: re-enter the nearest such node.
             self._activate(state, int(cand[near][np.argmin(dxy[near])]))

@@ -290,17 +290,16 @@ def test_climbing_links_take_the_yaw_correction() -> None:
     """A square loop whose second side climbs 4 units and fourth side descends them again, the VO's yaw
     biased by 0.1 rad on each climbing side only. Closed at its start, the solve with yaw noise from
     climbing (``yaw_per_sqrt_climb``) puts the correction on the climbing sides: their yaw residuals carry
-    nearly all of it and the flat sides keep their measured headings; without it the flat sides share it."""
+    over 90 % of it; without it the flat sides, as long, take more than 40 %."""
     n_side, step = 10, 1.0
-    geom, truth = [], [(0.0, 0.0, 0.0, 0.0)]
+    geom = []
     for side in range(4):
-        dz = (0.4 if side == 1 else -0.4 if side == 3 else 0.0)
-        bias = 0.1 / n_side if side in (1, 3) else 0.0
+        dz = 0.4 if side == 1 else -0.4 if side == 3 else 0.0
+        bias = 0.1 / n_side if side in (1, 3) else 0.0  # 0.1 rad over each climbing side
         for k in range(n_side):
             turn = math.pi / 2 if k == n_side - 1 else 0.0
-            geom.append((math.hypot(step, dz), dz, 0.0, turn + bias))
+            geom.append((step, dz, 0.0, turn + bias))  # d_xy, d_z, heading, facing
     geom_a = np.array(geom).T
-    geom_a[0] = step  # d_xy is horizontal
     n = len(geom)
     pose = np.zeros((4, n + 1))
     for i in range(n):

@@ -8,8 +8,8 @@ import click
 
 from pipeline.errors import PipelineError
 
-_ROUTES = ("carpark", "corridor", "figure8", "carpark-twin",
-           "corridor-twice", "corridor-ring", "carpark-loops")  # pipeline.synth.ROUTE_NAMES, kept literal so --help stays instant
+# pipeline.synth.ROUTE_NAMES, kept literal so --help stays instant
+_ROUTES = ("carpark", "corridor", "figure8", "carpark-twin", "corridor-twice", "corridor-ring", "carpark-loops")
 
 
 @click.command("synth")

@@ -15,10 +15,8 @@ Pure numpy; the one Python loop steps frames (a few thousand at most), not pixel
 
 from __future__ import annotations
 
-import dataclasses
-
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -443,7 +441,7 @@ def _carpark_twin() -> RouteSpec:
 
 
 def _carpark_loops() -> RouteSpec:
-    return dataclasses.replace(
+    return replace(
         _carpark_twin(), name="carpark-loops",
         description="carpark-twin's route (deck 0's loop, deck 1's twice, deck 0's again) through the carpark "
                     "whose decks differ: the loops revisit, the decks do not alias")
