@@ -10,8 +10,8 @@ vo`` (the route's preset), then four maps from that VO, ``vt,hdcn,gcn,expmap`` a
 with ``ann`` and with ``neuroslam``, each evaluated with ``pipeline eval --json``. Recordings already in
 DIR are kept (delete DIR to start over). ``--replay`` reruns only ``expmap`` on the four recorded maps into
 ``*-replay.mcap`` (layered on them; the other stages do not depend on its parameters, so the result is
-what a whole run gives): the fast path when tuning ``--set expmap.*`` over every route at once. The routes' default lengths take about
-1-3 minutes each for the whole chain on one core, about 10 s each replayed.
+what a whole run gives): the fast path when tuning ``--set expmap.*`` over every route at once. A route
+and seed takes 1-3 minutes of one core for the whole chain, about 10 s replayed.
 
 Prints one table row per route and seed (VO and map RMSE, map / VO, closures and false ones, precision,
 revisit recall, the no-template maps against the VO in % of path for both backends), the spread per
