@@ -16,12 +16,13 @@ Matching, two modes:
   happens.
 
 Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
-pose is re-entered at once. A far one must be on the same deck (``height_gate`` plus ``height_rate`` per unit
-climbed since it was made), old enough (``min_loop``) and within the odometric gate (the drift allowed since
-the last accepted closure, or since the candidate was made if that is shorter). Each visit the view fits
-is a hypothesis; a closure is taken once one plausible hypothesis has been confirmed ``seq_matches`` times
-either in a row as the only place the view fits, or while no other hypothesis (rivals included: places
-just outside the gate, ``rival_factor``, and repetitions of the stretch just behind) is being confirmed.
+pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once. A far one must be on the same deck
+(``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
+within the odometric gate (the drift allowed since the last accepted closure, or since the candidate was made
+if that is shorter). Each visit the view fits is a hypothesis; a closure is taken once one plausible
+hypothesis has been confirmed ``seq_matches`` times either in a row as the only place the view fits, or while
+no other hypothesis (rivals included: places just outside the gate, ``rival_factor``, and repetitions of the
+stretch just behind) is being confirmed.
 
 Activating an existing node other than the active one is a loop closure: a link from the active node to it
 (when that link does not exist yet) carries the motion dead-reckoned since the active node, the dead
@@ -119,20 +120,21 @@ class ExpmapParams:
     paper's matching rules (eq. 14 alone, or NeuroSLAM's template gating)."""
 
     near_xy: float = 0.5
-    """A matched node within this of the map's current pose (VO units) is the same place without further
-    checks (re-entering a place the map already agrees on); farther ones need verification. Also the
-    largest spacing of nodes created while the cells or template stay on one node. 0.5: the scanline VO's
+    """With /vt/match: a matched node within this of the map's current pose (VO units) is the same place
+    without further checks (re-entering a place the map already agrees on); farther ones need verification.
+    Also the largest spacing of nodes created while the template stays on one node. 0.5: the scanline VO's
     units per metre range over 0.7-2.7 between routes and between straights and turns, and at 1 unit a
     3 m wide corridor ring with a door every 4 m re-entered nodes one door off (93 of 149 closures false;
     README, "Loop closure on several routes")."""
 
     near_xy_cells: float = 1.0
-    """``near_xy`` without /vt/match (VO units): cell states match a stretch of nodes, not one view, and
-    the verification of the farther ones would act on evidence the odometry already holds (at 0.5, the
-    no-``vt`` maps of the corridor ring and of the short corridor end 3 % of their path worse than VO)."""
+    """``near_xy`` without /vt/match (VO units), also the node spacing there: cell states match a stretch
+    of nodes, not one view, and the verification of the farther ones would act on evidence the odometry
+    already holds (at 0.5, the no-``vt`` maps of the corridor ring and of the short corridor end 3 % of
+    their path worse than VO)."""
 
     near_yaw_deg: float = 20.0
-    """Largest yaw difference (degrees) for a matched node to count as near (``near_xy``)."""
+    """Largest yaw difference (degrees) for a matched node to count as near (``near_xy``, ``near_xy_cells``)."""
 
     height_gate: float = 1.0
     """A matched node more than this above or below the map's current pose (VO units) is another deck:
@@ -560,7 +562,7 @@ class ExpmapStage:
             state.rejected += 1  # only other decks matched (height gate)
         state.prev_template = template
         # No node of this place is near: a new node (while the place stays the same, the next frames find
-        # it near and stay on it, so nodes are at most near_xy apart).
+        # it near and stay on it, so nodes are at most near_xy, or near_xy_cells, apart).
         self._create(state, cells, frame, template)
 
     @staticmethod
