@@ -8,7 +8,8 @@ Usage:
 Per route and seed, in DIR (default /tmp/closure-battery): ``pipeline synth``, ``ingest``, ``run --stages
 vo`` (the route's preset), then four maps from that VO, ``vt,hdcn,gcn,expmap`` and ``hdcn,gcn,expmap``
 with ``ann`` and with ``neuroslam``, each evaluated with ``pipeline eval --json``. Recordings already in
-DIR are kept (delete DIR to start over). ``--replay`` reruns only ``expmap`` on the four recorded maps into
+DIR are kept (delete DIR to start over). ``--set`` maps go to ``*-set.mcap`` beside the defaults'
+(which stay as they are); ``--replay`` reruns only ``expmap`` on the four default maps into
 ``*-replay.mcap`` (layered on them; the other stages do not depend on its parameters, so the result is
 what a whole run gives): the fast path when tuning ``--set expmap.*`` over every route at once. A route
 and seed takes 1-3 minutes of one core for the whole chain, about 10 s replayed.
@@ -68,11 +69,17 @@ def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str])
         _call(["run", str(images), *preset, "--stages", "vo", "-o", str(vo)], log)
         shutil.rmtree(frames)
     for kind, (stages, backend) in KINDS.items():
-        rec = out / f"{tag}-{kind}.mcap"
-        if replay and rec.exists():
-            src, rec = rec, out / f"{tag}-{kind}-replay.mcap"
-            _call(["run", str(src), *preset, "--stages", "expmap", "-o", str(rec), "--force", *extra], log)
-        elif not rec.exists() or extra:
+        # The defaults' maps are kept as {tag}-{kind}.mcap; runs with --set go beside them, so a later run
+        # without --set never reuses a map made with other parameters.
+        base = out / f"{tag}-{kind}.mcap"
+        if not base.exists():
+            _call(["run", str(vo), *preset, "--stages", stages, *_backends(backend), "-o", str(base)], log)
+        rec = base
+        if replay:
+            rec = out / f"{tag}-{kind}-replay.mcap"
+            _call(["run", str(base), *preset, "--stages", "expmap", "-o", str(rec), "--force", *extra], log)
+        elif extra:
+            rec = out / f"{tag}-{kind}-set.mcap"
             _call(["run", str(vo), *preset, "--stages", stages, *_backends(backend), "-o", str(rec), "--force", *extra],
                   log)
         _call(["eval", str(rec), "--json", str(out / f"{tag}-{kind}.json"), "--force"], log)
