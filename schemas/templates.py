@@ -44,3 +44,9 @@ class VtMatch:
     cells produced anything, e.g. on the first frame, or in a run without the gcn stage)."""
     stored_hdc_valid: bool = False
     """The same for ``hdc_*_cells`` and /hdcn/state."""
+    alternate_ids: tuple[int, ...] = ()
+    """On a match, the other stored templates that also scored below the threshold, lowest score first
+    (at most ``vt.alternates``; empty on a creation). Where a view repeats, as a door every few metres
+    does, they are the other places this view may be."""
+    alternate_scores: tuple[float, ...] = ()
+    """Their scores, as ``score``."""

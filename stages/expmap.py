@@ -127,6 +127,12 @@ class ExpmapParams:
     3 m wide corridor ring with a door every 4 m re-entered nodes one door off (93 of 149 closures false;
     README, "Loop closure on several routes")."""
 
+    near_alternates: bool = True
+    """With /vt/match: the nodes of the alternate templates (``alternate_ids``: other templates the view
+    also fits) count as near candidates too, never as far ones. Where a view repeats, the best template
+    is often another repetition's while the place the map is at fits nearly as well; with this the map
+    stays on the earlier visit's nodes there instead of leaving them (corridor ring, README)."""
+
     near_xy_cells: float = 1.0
     """``near_xy`` without /vt/match (VO units), also the node spacing there: cell states match a stretch
     of nodes, not one view, and the verification of the farther ones would act on evidence the odometry
@@ -504,25 +510,31 @@ class ExpmapStage:
         state.weights = weights
 
     def _candidates(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray,
-                    vt: VtMatch | None, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """Nodes the place recognition proposes and their eq. 14 scores: the current template's nodes, or
-        (without templates) the nodes whose cells score below ``threshold``."""
+                    vt: VtMatch | None, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nodes the place recognition proposes, their eq. 14 scores, and which of them may close a loop
+        from afar: the current template's nodes (with ``near_alternates``, also the alternate templates'
+        nodes, which may only be re-entered near), or (without templates) the nodes whose cells score
+        below ``threshold``."""
         g = state.graph
         if vt is None:
             s = eg.scores(g.cells[:, : g.num_nodes], cells, ctx.mu_gc, ctx.mu_hdc, ctx.cells_per_ring)
             cand = np.flatnonzero(s < ctx.threshold)
-            return cand, s[cand]
+            return cand, s[cand], np.ones(len(cand), bool)
         if vt.template_id < 1:
             raise StageError(f"stage expmap: /vt/match at frame {frame} has template_id {vt.template_id}; "
                              f"templates count from 1")
-        cand = np.flatnonzero(g.template[: g.num_nodes] == vt.template_id)
-        return cand, np.zeros(len(cand))
+        template = g.template[: g.num_nodes]
+        if ctx.near_alternates and vt.alternate_ids:
+            cand = np.flatnonzero(np.isin(template, (vt.template_id, *vt.alternate_ids)))
+        else:
+            cand = np.flatnonzero(template == vt.template_id)
+        return cand, np.zeros(len(cand)), template[cand] == vt.template_id
 
     def _match_verified(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray, frame: int,
                         vt: VtMatch | None) -> None:
         g = state.graph
         template = 0 if vt is None else vt.template_id
-        cand, score = self._candidates(ctx, state, cells, vt, frame)
+        cand, score, primary = self._candidates(ctx, state, cells, vt, frame)
         now = eg.compose(g.pose[:, state.current: state.current + 1], state.local[:, None])[:, 0]
         delta = g.pose[:, cand] - now[:, None]
         delta[3] = eg.wrap_angle(delta[3])
@@ -531,13 +543,22 @@ class ExpmapStage:
         level = np.abs(delta[2]) <= ctx.height_gate
         near_xy = ctx.near_xy if vt is not None else ctx.near_xy_cells
         near = level & (dxy <= near_xy) & (dyaw <= ctx.near_yaw_deg)
+        age = state.odometer - state.node_odometer[cand]
+        # The best template's nodes come first; an alternate's only where none is near, and only an
+        # earlier visit's: this visit's own nodes of it are the view repeating just behind, and re-entering
+        # them would hide the far matches of the best template.
+        near &= primary | (age >= ctx.min_loop)
+        if (near & primary).any():
+            near &= primary
         if near.any():
             # The same place in the map as it stands: re-enter the nearest such node.
             self._activate(state, int(cand[near][np.argmin(dxy[near])]))
             state.prev_template = template
             return
+        if not primary.all():  # the alternates' nodes only re-enter near
+            cand, score, delta, dxy, dyaw, level, near, age = (
+                a[..., primary] for a in (cand, score, delta, dxy, dyaw, level, near, age))
         fresh = vt is None or template != state.prev_template
-        age = state.odometer - state.node_odometer[cand]
         old = ~near & (age >= ctx.min_loop)
         climbed = state.climb - state.node_climb[cand]
         far = old & (np.abs(delta[2]) <= ctx.height_gate + ctx.height_rate * climbed)

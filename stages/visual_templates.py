@@ -40,7 +40,9 @@ __all__ = [
     "build_kernels",
     "init_state",
     "injection_energy",
+    "BankMatch",
     "best_match",
+    "search_bank",
     "match_templates",
     "patch_normalise",
     "preprocess",
@@ -166,6 +168,13 @@ class VisualTemplateParams:
     screen: int = 32
     """Templates kept by the screened search's descriptor ranking (the exact score decides among them)."""
 
+    alternates: int = 8
+    """On a match, up to this many other templates that also score below ``match_threshold`` are
+    reported (lowest score first; 0 reports none). They change nothing here: where the view repeats (a
+    door every few metres) the best template may be another repetition's, and the experience map uses
+    them to stay on the place it is already at. With ``search="screened"`` only screened templates
+    are scored, so an alternate outside the screen is not reported."""
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "crop_rows", svo._check_range("crop_rows", self.crop_rows))
         object.__setattr__(self, "crop_cols", svo._check_range("crop_cols", self.crop_cols))
@@ -198,6 +207,7 @@ class VisualTemplateParams:
         if self.search not in _SEARCHES:
             raise ValueError(f"search must be one of {_SEARCHES}, got {self.search!r}")
         object.__setattr__(self, "screen", _count("screen", self.screen, 1))
+        object.__setattr__(self, "alternates", _count("alternates", self.alternates, 0))
 
 
 # --------------------------------------------------------------------------------------------
@@ -360,6 +370,13 @@ class VtResult:
 
     cells: tuple[float, float, float, float, float]
     """Cells stored with the template: (gc x, gc y, gc z, hdc yaw, hdc height)."""
+
+    alternates: tuple[int, ...] = ()
+    """On a match, the other templates (1-based) scoring below the threshold, lowest score first, at
+    most ``params.alternates``; empty on a creation."""
+
+    alternate_scores: tuple[float, ...] = ()
+    """Their scores."""
 
 
 def _shift_table(max_y: int, max_x: int) -> tuple[np.ndarray, np.ndarray]:
@@ -548,37 +565,69 @@ _SCREEN_MIN = 24  # fewer templates: the exact pass alone is cheaper than screen
 def best_match(kernels: VtKernels, current: np.ndarray, templates: np.ndarray, templates32: np.ndarray,
                l1: np.ndarray) -> tuple[int, float, int]:
     """The template with the lowest score, its score and shift index: exactly what ``match_templates``
-    followed by a first-index argmin returns, at about half the cost for large banks.
+    followed by a first-index argmin returns, at about half the cost for large banks (``search_bank``
+    without the templates below a score). Returns ``(row, score, shift index)``.
+    """
+    m = search_bank(kernels, current, templates, templates32, l1)
+    return m.row, m.score, m.shift_index
+
+
+@dataclass(frozen=True)
+class BankMatch:
+    """``search_bank``'s answer: the winner and the other templates below the asked score."""
+
+    row: int
+    """Row of the lowest-scoring template (the first such row on a tie)."""
+
+    score: float
+    """Its score."""
+
+    shift_index: int
+    """Its best shift, an index into ``kernels.shift_y/shift_x`` (-1: no shift scored)."""
+
+    below_rows: np.ndarray
+    """The other rows scoring below ``below``, lowest score first (ties to the lower row)."""
+
+    below_scores: np.ndarray
+    """Their scores."""
+
+
+def search_bank(kernels: VtKernels, current: np.ndarray, templates: np.ndarray, templates32: np.ndarray,
+                l1: np.ndarray, below: float = -math.inf) -> BankMatch:
+    """The lowest-scoring template, and every other template scoring below ``below``, with the scores
+    ``match_templates`` gives (bit for bit).
 
     A float32 pass brackets every template's best score within a rigorous rounding bound (comment
-    above); only templates whose lower bound does not exceed the lowest upper bound can be the
-    winner (or tie with it), and only those are scored again in float64. ``templates32`` and ``l1``
-    are the float32 copies and the L1 norms of ``templates``. Returns ``(row, score, shift index)``.
+    above); only templates whose lower bound does not exceed the lowest upper bound (or ``below``) can
+    be the winner, tie with it or score below ``below``, and only those are scored again in float64.
+    ``templates32`` and ``l1`` are the float32 copies and the L1 norms of ``templates``.
     """
     n = templates.shape[0]
     rows, cols = kernels.params.resize
     if n < _SCREEN_MIN:
-        scores, index = match_templates(kernels, current, templates)
-        k = int(np.argmin(scores))
-        return k, float(scores[k]), int(index[k])
-    approx = _window_sums(kernels, current.astype(np.float32), templates32).astype(np.float64)
-    terms = rows * cols
-    margin = 1.01 * (terms + 2) * _U32 * (float(np.abs(current).sum()) + l1) + 1e-300
-    low = np.maximum(approx - margin[:, None], 0.0)
-    low /= kernels.overlap_rows
-    low *= kernels.overlap_cols
-    high = approx + margin[:, None]
-    high /= kernels.overlap_rows
-    high *= kernels.overlap_cols
-    lower = low.min(axis=1)
-    upper = high.min(axis=1)
-    if not (np.isfinite(lower).all() and np.isfinite(upper).all()):
         candidates = np.arange(n)
     else:
-        candidates = np.flatnonzero(lower <= upper.min())
+        approx = _window_sums(kernels, current.astype(np.float32), templates32).astype(np.float64)
+        terms = rows * cols
+        margin = 1.01 * (terms + 2) * _U32 * (float(np.abs(current).sum()) + l1) + 1e-300
+        low = np.maximum(approx - margin[:, None], 0.0)
+        low /= kernels.overlap_rows
+        low *= kernels.overlap_cols
+        high = approx + margin[:, None]
+        high /= kernels.overlap_rows
+        high *= kernels.overlap_cols
+        lower = low.min(axis=1)
+        upper = high.min(axis=1)
+        if not (np.isfinite(lower).all() and np.isfinite(upper).all()):
+            candidates = np.arange(n)
+        else:
+            candidates = np.flatnonzero(lower <= max(float(upper.min()), below))
     scores, index = match_templates(kernels, current, templates[candidates])
     i = int(np.argmin(scores))  # candidates ascend, so the first index still wins ties
-    return int(candidates[i]), float(scores[i]), int(index[i])
+    others = np.flatnonzero(scores < below)
+    others = others[others != i]
+    others = others[np.argsort(scores[others], kind="stable")]
+    return BankMatch(int(candidates[i]), float(scores[i]), int(index[i]), candidates[others], scores[others])
 
 
 def describe(image: np.ndarray) -> np.ndarray:
@@ -639,14 +688,19 @@ def step(kernels: VtKernels, state: TemplateBank, image: np.ndarray,
         raise ValueError(f"cells must be 5 numbers (gc x, y, z, hdc yaw, height), got shape {stored.shape}")
 
     n = state.count
-    if n and p.search == "screened" and n > p.screen + _PRIOR[1] - _PRIOR[0]:
-        rows = screen_candidates(state.store.desc[:n], describe(current), p.screen, state.prev_id)
-        k, best_score, j = best_match(kernels, current, state.templates[rows], state.store.templates32[rows],
-                                      state.store.l1[rows])
-        k = int(rows[k])
-    elif n:
-        k, best_score, j = best_match(kernels, current, state.templates, state.store.templates32[:n],
-                                      state.store.l1[:n])
+    below = p.match_threshold if p.alternates else -math.inf
+    alt_rows, alt_scores = np.zeros(0, np.int64), np.zeros(0)
+    if n:
+        if p.search == "screened" and n > p.screen + _PRIOR[1] - _PRIOR[0]:
+            rows = screen_candidates(state.store.desc[:n], describe(current), p.screen, state.prev_id)
+            m = search_bank(kernels, current, state.templates[rows], state.store.templates32[rows],
+                            state.store.l1[rows], below)
+        else:  # the whole bank, as views (no copy)
+            rows = np.arange(n)
+            m = search_bank(kernels, current, state.templates, state.store.templates32[:n], state.store.l1[:n],
+                            below)
+        k, best_score, j = int(rows[m.row]), m.score, m.shift_index
+        alt_rows, alt_scores = rows[m.below_rows[: p.alternates]], m.below_scores[: p.alternates]
     else:
         k, best_score, j = -1, math.inf, -1
     # The dummy's 10 sits first in the list of scores, so it wins ties (spec (b) step 2).
@@ -697,5 +751,7 @@ def step(kernels: VtKernels, state: TemplateBank, image: np.ndarray,
         energy=energy if energy > 0.0 else 0.0,
         decay=float(decay[vt_id - 1]),
         cells=tuple(float(v) for v in store.cells[vt_id - 1]),  # type: ignore[arg-type]
+        alternates=() if create else tuple(int(r) + 1 for r in alt_rows),
+        alternate_scores=() if create else tuple(float(v) for v in alt_scores),
     )
     return new, result

@@ -51,7 +51,7 @@ def _stored_cells(inputs: FrameInputs) -> tuple[float, float, float, float, floa
 
 class VtStage:
     name: ClassVar[str] = "vt"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2  # 2: /vt/match lists the alternate templates
     Params: ClassVar[type] = VtParams
     # The template stage at frame k stores the cells' decoded state of frame k-1 (NeuroSLAM's main loop).
     inputs: ClassVar[tuple[Port, ...]] = (Port(topics.CAMERA_IMAGE, CompressedImage),
@@ -89,5 +89,6 @@ class VtStage:
             score=r.score, num_templates=r.num_templates, inject=r.inject, energy=r.energy, decay=r.decay,
             shift_x_px=r.shift_x, shift_y_px=r.shift_y, gc_x_cells=gx, gc_y_cells=gy, gc_z_cells=gz,
             hdc_yaw_cells=yaw, hdc_height_cells=height, best_template_id=r.best_id,
-            stored_gc_valid=bool(finite[:3].all()), stored_hdc_valid=bool(finite[3:].all()))
+            stored_gc_valid=bool(finite[:3].all()), stored_hdc_valid=bool(finite[3:].all()),
+            alternate_ids=r.alternates, alternate_scores=r.alternate_scores)
         return VtState(kernels, bank), {MATCH_TOPIC: msg}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -228,6 +229,64 @@ def test_verified_map_rejects_every_planted_match_and_keeps_the_true_ones() -> N
     # The same route without plants closes the same way.
     clean_state, _ = _run(clean)
     assert clean_state.accepted >= 1 and all(d < 2.0 for *_x, d in _long_links(clean_state, truth))
+
+
+def _with_alternates(frames: list[FrameInputs], vts: dict[int, VtMatch]) -> list[FrameInputs]:
+    """``frames`` with the /vt/match of each frame in ``vts`` replaced."""
+    out = []
+    for f in frames:
+        if f.frame in vts:
+            f = replace(f, messages={**f.messages, "/vt/match": vts[f.frame]})
+        out.append(f)
+    return out
+
+
+def test_alternate_templates_hold_the_map_on_the_earlier_visit() -> None:
+    """After the loop has closed, the second pass's views are planted to fit best a template of the far
+    side of the square (another repetition of the view, as a door down a corridor), with the true place's
+    template only an alternate (``alternate_ids``). With ``near_alternates`` the map stays on the first
+    lap's nodes, closing onto the true places only; without it, it leaves them for new nodes."""
+    truth, lap_s, frames = _route({})
+    start = _lap_frame(lap_s, 86.0)
+    vts = {}
+    for f in frames[start:]:
+        vt = f.messages["/vt/match"]
+        far = 1 + int(((lap_s[f.frame] + 40.0) % 80.0) // 1.0)  # the opposite side: beyond any gate
+        vts[f.frame] = replace(vt, template_id=far, created=False, alternate_ids=(vt.template_id,))
+    lap1_end = _lap_frame(lap_s, 80.0)
+
+    def on_lap1(state: object, traj: Trajectory) -> np.ndarray:
+        return state.graph.frame[np.asarray(traj.node_id[start:])] < lap1_end  # type: ignore[attr-defined]
+
+    clean = on_lap1(*_run(frames))
+    assert clean.sum() >= 10  # the unplanted map holds the first lap's nodes here (up to the next corner)
+    for near_alternates in (True, False):
+        state, traj = _run(_with_alternates(frames, vts), near_alternates=near_alternates)
+        held = on_lap1(state, traj)[clean]
+        assert all(d < 2.0 for *_x, d in _long_links(state, truth))
+        if near_alternates:
+            assert held.all()
+        else:
+            assert held.mean() < 0.2, held
+
+
+def test_alternates_from_the_stretch_just_behind_change_nothing() -> None:
+    """On the first lap each view also fits the template of the metre just behind (an alternate whose
+    nodes the map made moments ago): re-entering those would hold the map back, so the map is the one
+    made without alternates, node for node."""
+    truth, lap_s, frames = _route({})
+    vts = {}
+    for f in frames[: _lap_frame(lap_s, 80.0)]:
+        vt = f.messages["/vt/match"]
+        if vt.template_id > 1:
+            vts[f.frame] = replace(vt, alternate_ids=(vt.template_id - 1,))
+    plain_state, plain = _run(frames)
+    alt_state, alt = _run(_with_alternates(frames, vts))
+    assert alt.node_id == plain.node_id  # type: ignore[attr-defined]
+    assert alt_state.graph.num_nodes == plain_state.graph.num_nodes  # type: ignore[attr-defined]
+    # Without the age rule the same alternates would be re-entered: the check above can fail.
+    young, _t = _run(_with_alternates(frames, vts), min_loop=0.0)
+    assert young.graph.num_nodes < plain_state.graph.num_nodes  # type: ignore[attr-defined]
 
 
 def _aliased_ring(side2: float) -> tuple[np.ndarray, list[int], list[FrameInputs]]:

@@ -74,6 +74,13 @@ def test_port_settings_match_or_create_by_the_threshold(port_run: Path) -> None:
         assert m.created == (m.score > 3.4)
         if not m.created:
             assert m.best_template_id == m.template_id
+        # The alternates are other earlier templates that fit too, no better than the match.
+        assert m.template_id not in m.alternate_ids and len(set(m.alternate_ids)) == len(m.alternate_ids)
+        assert all(m.score <= a < 3.4 for a in m.alternate_scores)
+        assert list(m.alternate_scores) == sorted(m.alternate_scores)
+        assert all(0 < a <= m.num_templates for a in m.alternate_ids)
+        assert not (m.created and m.alternate_ids)
+    assert sum(len(m.alternate_ids) for m in got) > 0  # the route does revisit: some views fit several
 
 
 def test_matlab_defaults_differ_from_the_port_only_through_the_std(port_run: Path, kitti_rec: Path,
@@ -193,6 +200,15 @@ def test_matching_equals_the_literal_comparison_bit_for_bit(kitti_dir: Path) -> 
         scores, index = vtm.match_templates(k, probe, templates[5:])
         t = int(np.argmin(scores))
         assert vtm.best_match(k, probe, templates[5:], *_screen_inputs(templates[5:])) == (t, scores[t], index[t])
+        # Every other template below a score is found too, with its exact score, lowest first.
+        for below in (float(np.median(scores)), float(scores.max()) + 1.0, float(scores.min())):
+            m = vtm.search_bank(k, probe, templates[5:], *_screen_inputs(templates[5:]), below=below)
+            want = np.flatnonzero(scores < below)
+            want = want[want != t]
+            want = want[np.argsort(scores[want], kind="stable")]
+            assert (m.row, m.score) == (t, scores[t])
+            np.testing.assert_array_equal(m.below_rows, want)
+            np.testing.assert_array_equal(m.below_scores, scores[want])
 
 
 def _screen_inputs(templates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -257,6 +273,9 @@ def test_first_templates_decay_re_entry_and_injection() -> None:
     assert (r4.template_id, r4.created, r4.score, r4.inject, r4.decay) == (1, False, 0.0, True, 0.5)
     assert r4.energy == pytest.approx(ENERGY, rel=1e-15) and r4.cells == (0.0, 0.0, 0.0, 0.0, 0.0)
     assert (r5.template_id, r5.inject) == (1, True)
+    # The other three copies fit as well: they are the alternates (none on a creation).
+    assert (r4.alternates, r4.alternate_scores) == ((2, 3, 4), (0.0, 0.0, 0.0))
+    assert all(r.alternates == () for r in results if r.created)
     # A new scene creates template 5 (storing frame 6's cells); matching it on the next frame does not
     # inject, because the previous template was itself.
     r6, r7 = results[6], results[7]
