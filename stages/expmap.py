@@ -16,7 +16,8 @@ Matching, two modes:
   happens.
 
 Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
-pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once. A far one must be on the same deck
+pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once; where the template has none, so is
+an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). A far one must be on the same deck
 (``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
 within the odometric gate (the drift allowed since the last accepted closure, or since the candidate was made
 if that is shorter). Each visit the view fits is a hypothesis; a closure is taken once one plausible
@@ -128,7 +129,7 @@ class ExpmapParams:
     README, "Loop closure on several routes")."""
 
     near_alternates: bool = True
-    """With /vt/match: the nodes of the alternate templates (``alternate_ids``: other templates the view
+    """With /vt/match and ``verify``: the nodes of the alternate templates (``alternate_ids``: other templates the view
     also fits) count as near candidates too, never as far ones. Where a view repeats, the best template
     is often another repetition's while the place the map is at fits nearly as well; with this the map
     stays on the earlier visit's nodes there instead of leaving them (corridor ring, README)."""

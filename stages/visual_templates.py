@@ -18,6 +18,10 @@ every template in float32 (half the memory traffic), brackets each score with a 
 bound, and re-scores in float64 only the templates that can still be the winner, so the result is
 bit for bit the literal float64 loop's (``best_match``). ``benchmarks/vt_speed.py`` has the figures.
 
+Besides the best template, a match reports the other templates that score below the threshold too
+(``alternates``): NeuroSLAM keeps only the best, and nothing here depends on them, but where a view
+repeats they tell the experience map which other places the view fits.
+
 No file I/O, no framework imports.
 """
 

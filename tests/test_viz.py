@@ -259,7 +259,8 @@ def _handmade(path: Path) -> None:
             a = np.linspace(0, k * 0.3, k + 1)
             shrink = 1.0 - 0.01 * k
             out.write("/vt/match", VtMatch(k, t, stored_gc_valid=True, stored_hdc_valid=True, template_id=1 + k % 4,
-                                           created=k < 4, score=0.5 * k, num_templates=min(k + 1, 4)), k, t)
+                                           created=k < 4, score=0.5 * k, num_templates=min(k + 1, 4),
+                                           alternate_ids=tuple(range(1, k % 3 + 1))), k, t)
             out.write("/expmap/graph", ExpmapGraph(
                 k, t, current_id=k, num_nodes=k + 1, num_links=k,
                 node_x=tuple(10 * shrink * np.cos(a)), node_y=tuple(10 * shrink * np.sin(a)),
@@ -294,7 +295,7 @@ def test_view_paints_map_templates_and_neuroslam_activity(tmp_path: Path) -> Non
     assert _rows(c, "/expmap/pose/trail", "LineStrips3D") == N
     assert _rows(c, "/vt/match/decoded", "Scalars") == N
     vt = rrd_column(tmp_path / "h.rrd", "/vt/match/decoded", "Scalars:scalars")
-    assert vt[5][2] == [2.0, 4.0, 2.5]  # template_id, num_templates, score: one series each
+    assert vt[5][2] == [2.0, 4.0, 2.5, 2.0]  # template_id, num_templates, score, alternates: one series each
     size = rrd_column(tmp_path / "h.rrd", "/expmap/graph/size", "Scalars:scalars")
     assert [v for _f, _t, v in size][-1] == [N, N - 1]  # nodes, links
     assert _rows(c, "/hdcn/state/sheet", "Image") == N // 2

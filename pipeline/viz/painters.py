@@ -387,11 +387,15 @@ def _cube(topic: str, msgs: Sequence[GcState]) -> list[Paint]:
 
 
 class VtPainter(Painter):
-    """pipeline.VtMatch -> matched template id, match score and template count."""
+    """pipeline.VtMatch -> matched template id, template count, match score and how many other templates
+    the view fits too (its alternates: high along a repeating corridor)."""
 
     def paint(self, frames: np.ndarray, times: np.ndarray, msgs: Sequence[VtMatch]) -> list[Paint]:
-        return [_fields(f"{self.topic}/decoded", "vt", msgs, ("template_id", "num_templates", "score"), self.style,
-                        ((66, 135, 245), (60, 180, 75), (230, 25, 75)))]
+        values = np.array([(m.template_id, m.num_templates, m.score, len(m.alternate_ids)) for m in msgs],
+                          dtype=np.float64)
+        names = [self.style.name(n) for n in ("template_id", "num_templates", "score", "alternates")]
+        colors = [self.style.color(c) for c in ((66, 135, 245), (60, 180, 75), (230, 25, 75), (145, 30, 180))]
+        return [_multi(f"{self.topic}/decoded", "vt", values, names, colors)]
 
 
 def _poses(msgs: Sequence[PoseInFrame]) -> tuple[np.ndarray, np.ndarray]:
