@@ -17,8 +17,9 @@ Matching, two modes:
 
 Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
 pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once; where the template has none, so is
-an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). A far one must be on the same deck
-(``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
+an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). A far
+one (only with ``/vt/match``, unless ``cells_far``: cell states alone never close from afar) must be on the
+same deck (``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
 within the odometric gate (the drift allowed since the last accepted closure, or since the candidate was made
 if that is shorter). Each visit the view fits is a hypothesis; a closure is taken once one plausible
 hypothesis has been confirmed ``seq_matches`` times either in a row as the only place the view fits, or while
@@ -133,6 +134,14 @@ class ExpmapParams:
     also fits) count as near candidates too, never as far ones. Where a view repeats, the best template
     is often another repetition's while the place the map is at fits nearly as well; with this the map
     stays on the earlier visit's nodes there instead of leaving them (corridor ring, README)."""
+
+    cells_far: bool = False
+    """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
+    default: the cells integrate the same odometry as the map, so a far match is the torus aliasing or the
+    cells' own drift, never evidence the map lacks. On the 30 routes and seeds of the README's battery
+    every such closure but a handful was false (2 m / 30 degrees), and they made no-``vt`` maps up to
+    1.8 % of the path worse than the VO; without them the maps are within -0.6..+0.1 %. Near matches
+    (``near_xy_cells``) are re-entered either way. On for cells that carry an outside cue."""
 
     near_xy_cells: float = 1.0
     """``near_xy`` without /vt/match (VO units), also the node spacing there: cell states match a stretch
@@ -563,7 +572,7 @@ class ExpmapStage:
         old = ~near & (age >= ctx.min_loop)
         climbed = state.climb - state.node_climb[cand]
         far = old & (np.abs(delta[2]) <= ctx.height_gate + ctx.height_rate * climbed)
-        if far.any() and fresh:
+        if far.any() and fresh and (vt is not None or ctx.cells_far):
             # The drift to correct is the odometry's since the last accepted closure, and never more than
             # its along the path from the candidate's creation to here (the map holds the rest).
             travelled = np.minimum(state.travelled, age)
@@ -581,7 +590,7 @@ class ExpmapStage:
                 state.prev_template = template
                 return
         elif fresh and old.any():
-            state.rejected += 1  # only other decks matched (height gate)
+            state.rejected += 1  # only other decks matched (height gate), or cell states alone (cells_far)
         state.prev_template = template
         # No node of this place is near: a new node (while the place stays the same, the next frames find
         # it near and stay on it, so nodes are at most near_xy, or near_xy_cells, apart).

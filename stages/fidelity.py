@@ -45,6 +45,20 @@ def angle_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.abs(wrap_angle(np.asarray(a) - np.asarray(b))))
 
 
+def ring_tracking_rms(decoded: np.ndarray, reference: np.ndarray, period: float) -> float:
+    """RMS of the wrapped difference ``decoded - reference`` on a ring of ``period`` (the same units),
+    after removing their mean circular offset: where a backend's packet starts is its own convention
+    (NeuroSLAM's grid at cell 17, the learned cells at 0), how far it then strays from its input is
+    what path integration is judged by. NaN for no samples."""
+    d = np.asarray(decoded, dtype=np.float64) - np.asarray(reference, dtype=np.float64)
+    if d.size == 0:
+        return float("nan")
+    phase = np.exp(2j * np.pi * d / period)
+    offset = np.angle(phase.mean()) * period / (2 * np.pi)
+    e = (d - offset + period / 2) % period - period / 2
+    return float(np.sqrt(np.mean(e**2)))
+
+
 def stats(err_deg: np.ndarray, mask: np.ndarray, sequences: int) -> FidelityStats:
     e = err_deg[mask]
     if e.size == 0:

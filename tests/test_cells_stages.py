@@ -477,3 +477,20 @@ def test_compare_teacher_records_and_paints_both_bumps() -> None:
     ctx = stage.setup(HdcnParams())
     st, out = stage.step(ctx, stage.init(ctx), _frame(0))
     assert out["/hdcn/state"].teacher_yaw_activity == () and len(out["/hdcn/state"].yaw_activity) == 37
+
+
+def test_ring_tracking_rms_removes_the_offset_and_wraps() -> None:
+    """Closed forms: a constant offset (across the wrap) is no error; +-e about it gives e; half the
+    samples 0.6 of a turn ahead (that is 0.4 behind) sit 0.2 of a turn either side of the circular mean
+    offset, so the RMS is 0.2 of a turn, not the 0.3 an unwrapped difference would give."""
+    import math
+
+    from stages.fidelity import ring_tracking_rms
+
+    ref = np.linspace(0.0, 100.0, 400)
+    assert ring_tracking_rms((ref + 17.0) % 36.0, ref % 36.0, 36.0) == pytest.approx(0.0, abs=1e-9)
+    wiggle = np.where(np.arange(400) % 2 == 0, 0.5, -0.5)
+    assert ring_tracking_rms((ref + 35.0 + wiggle) % 36.0, ref, 36.0) == pytest.approx(0.5, abs=1e-9)
+    ahead = np.where(np.arange(400) % 2 == 0, 0.6, 0.0) * 2 * np.pi
+    assert math.degrees(ring_tracking_rms(ref + ahead, ref, 2 * np.pi)) == pytest.approx(72.0, abs=1e-6)
+    assert math.isnan(ring_tracking_rms(np.zeros(0), np.zeros(0), 36.0))

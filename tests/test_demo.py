@@ -1,6 +1,7 @@
 """`pipeline demo` on a short carpark route: every output is written, the experience maps of both
 systems beat raw VO with only true loop closures, and without templates (the cells alone) neither map is
-worse than the VO by more than 2 % of the path, the learned one within 2 % of NeuroSLAM's."""
+worse than the VO by more than 2 % of the path, the learned one within 2 % of NeuroSLAM's, and the learned
+cells' decoded states follow their odometry at least as closely as NeuroSLAM's."""
 
 from __future__ import annotations
 
@@ -42,7 +43,9 @@ def test_demo_writes_everything(demo_dir: Path) -> None:
 
 
 def test_demo_maps_beat_vo_with_true_closures_and_the_cells_check_holds(demo_dir: Path) -> None:
-    from pipeline.commands.demo import NOVT_MARGIN_PCT, cells_check
+    from dataclasses import replace
+
+    from pipeline.commands.demo import NOVT_MARGIN_PCT, cells_check, path_integration
 
     all_rows = json.loads((demo_dir / "metrics.json").read_text())
     rows = {(r["run"].split()[0], r["trajectory"]): r for r in all_rows}
@@ -54,12 +57,20 @@ def test_demo_maps_beat_vo_with_true_closures_and_the_cells_check_holds(demo_dir
         novt = rows[(f"{system}-novt", "expmap")]
         assert novt["false_closures"] == 0 and novt["rmse_pct"] <= vo["rmse_pct"] + NOVT_MARGIN_PCT, novt
     assert rows[("learned-novt", "expmap")]["rmse_pct"] <= rows[("neuroslam-novt", "expmap")]["rmse_pct"] + 2.0
-    check = cells_check(all_rows)
+    # The learned cells' decoded states follow the odometry they integrate closer than NeuroSLAM's CANNs
+    # (whose packets lag their input: tens of degrees of heading on this route).
+    pi = {name: path_integration(demo_dir / f"{name}-novt.mcap") for name in ("learned", "neuroslam")}
+    assert pi["learned"].heading_deg < 1.0 < pi["neuroslam"].heading_deg, pi
+    assert pi["learned"].grid_cells < pi["neuroslam"].grid_cells, pi
+    check = cells_check(all_rows, pi)
     assert check.startswith("PASS") and check in (demo_dir / "metrics.md").read_text()
-    # The check can fail: a no-vt map 3 % of the path worse than the VO is refused.
+    # The check can fail: a no-vt map 3 % of the path worse than the VO is refused, and so are learned
+    # cells whose heading strays further from their input than NeuroSLAM's.
     worse = [dict(r, rmse_pct=r["rmse_pct"] + 3.0) if r["run"].startswith("learned-novt") and
              r["trajectory"] == "expmap" else r for r in all_rows]
-    assert cells_check(worse).startswith("FAIL")
+    assert cells_check(worse, pi).startswith("FAIL")
+    astray = dict(pi, learned=replace(pi["learned"], heading_deg=pi["neuroslam"].heading_deg + 1.5))
+    assert cells_check(all_rows, astray).startswith("FAIL")
 
 
 def test_demo_refuses_to_clobber_an_earlier_demo(demo_dir: Path) -> None:

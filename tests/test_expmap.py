@@ -205,7 +205,8 @@ def test_final_solve_improves_the_square_loop_beyond_the_per_frame_sweeps() -> N
     t = truth[:, :2]
     err = {}
     for solve in (False, True):
-        traj: Trajectory = _run(frames, final_solve=solve, solver="relax")[1]["/expmap/trajectory"]  # type: ignore[assignment]
+        traj: Trajectory = _run(frames, final_solve=solve, solver="relax",  # type: ignore[assignment]
+                                cells_far=True)[1]["/expmap/trajectory"]
         err[solve] = _aligned_rmse(np.c_[traj.x, traj.y], t)
     assert err[True] < err[False], err
 
@@ -229,8 +230,15 @@ def test_relaxation_spreads_a_yaw_closure_error_evenly() -> None:
 
 
 def test_square_loop_with_yaw_bias_is_corrected_by_the_loop_closure() -> None:
+    """The cells here decode the true pose, a cue from outside the odometry (``cells_far``): their far
+    match at the start closes the loop. By default cell states never close from afar (real cells integrate
+    the map's own odometry), so the same route keeps the VO's shape, the far matches refused."""
     truth, frames = _square_loop()
-    state, out = _run(frames)
+    plain, plain_out = _run(frames)
+    assert plain.accepted == 0 and plain.rejected > 0
+    np.testing.assert_allclose(np.c_[plain_out["/expmap/trajectory"].x, plain_out["/expmap/trajectory"].y],  # type: ignore[attr-defined]
+                               _dead_reckon(frames), atol=1e-9)
+    state, out = _run(frames, cells_far=True)
     traj: Trajectory = out["/expmap/trajectory"]  # type: ignore[assignment]
     graph: ExpmapGraph = out["/expmap/graph"]  # type: ignore[assignment]
     m, odo, t = np.c_[traj.x, traj.y], _dead_reckon(frames), truth[:, :2]

@@ -11,9 +11,11 @@ the trajectory plot and the metrics table.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,46 @@ NOVT_STAGES = ("hdcn", "gcn", "expmap")
 learned and NeuroSLAM cells differ (the learned-vs-NeuroSLAM check of metrics.md)."""
 NOVT_MARGIN_PCT = 2.0
 """A map without templates may be worse than the VO by at most this much of the path (percent)."""
+PI_MARGIN = (1.0, 0.1)
+"""How much further than NeuroSLAM's CANNs the learned cells' decoded heading (degrees) and grid position
+(cells) may stray from the odometry they integrate (RMS, runs without templates), for the check to pass."""
+
+
+@dataclass(frozen=True)
+class PathIntegration:
+    """How far a run's decoded cell states stray from the odometry they integrate (``/hdcn/state``
+    ``yaw_rad`` against ``yaw_input_rad``, ``/gcn/state`` ``*_cells`` against ``input_*_cells``), RMS over
+    the frames once each ring's mean offset is removed (``stages.fidelity.ring_tracking_rms``)."""
+
+    heading_deg: float
+    """Head direction, degrees."""
+    grid_cells: float
+    """Grid position, x, y and z together, grid cells."""
+
+
+def path_integration(path: Path) -> PathIntegration:
+    """The decoded states' path-integration error of one recording (it must hold both cell channels)."""
+    import numpy as np
+
+    from pipeline import codec, topics
+    from pipeline.compare import ring_periods
+    from pipeline.recording import Recording
+    from schemas import GcState, HdcState
+    from stages.fidelity import ring_tracking_rms
+
+    rec = Recording(path)
+    for topic in (topics.HDCN_STATE, topics.GCN_STATE):
+        if topic not in rec.channels:
+            raise PipelineError(f"{path}: no {topic} channel to judge the cells' path integration by")
+    hd = [codec.from_proto(HdcState, rec.decoder(topics.HDCN_STATE)(m.data))
+          for m in rec.messages([topics.HDCN_STATE])]
+    gc = [codec.from_proto(GcState, rec.decoder(topics.GCN_STATE)(m.data)) for m in rec.messages([topics.GCN_STATE])]
+    yaw = np.array([(m.yaw_rad, m.yaw_input_rad) for m in hd])
+    heading = math.degrees(ring_tracking_rms(yaw[:, 0], yaw[:, 1], 2 * math.pi))
+    cells = ring_periods(rec, topics.GCN_STATE).get("*_cells", 36.0)
+    grid = np.array([(m.x_cells, m.y_cells, m.z_cells, m.input_x_cells, m.input_y_cells, m.input_z_cells) for m in gc])
+    axes = [ring_tracking_rms(grid[:, k], grid[:, k + 3], cells) for k in range(3)]
+    return PathIntegration(heading, math.sqrt(sum(a * a for a in axes) / 3))
 
 
 def _run(parent: Path, out: Path, names: list[str], sets: tuple[str, ...], command: str) -> tuple[str, float, int]:
@@ -119,7 +161,7 @@ def command(output: Path, frames: int | None, seed: int, jobs: int, viz_text: st
     ctx.invoke(evaluate.command, runs=tuple(runs.values()) + tuple(novt.values()), json_path=metrics,
                plot_path=plot, force=True)
     rows = json.loads(metrics.read_text())
-    check = cells_check(rows)
+    check = cells_check(rows, {name: path_integration(p) for name, p in novt.items()})
     _write_table(output / "metrics.md", rows, check)
     _say(check)
 
@@ -140,17 +182,24 @@ def _system(row: dict[str, Any]) -> str:
     return str(row["run"]).split()[0]
 
 
-def cells_check(rows: list[dict[str, Any]]) -> str:
-    """The learned-vs-NeuroSLAM check, on the runs without templates (the cells alone drive the map there):
-    each system's map is at most ``NOVT_MARGIN_PCT`` % of the path worse than the VO, and the learned
-    map is no worse than NeuroSLAM's by more than that margin. One line, starting PASS or FAIL."""
+def cells_check(rows: list[dict[str, Any]], pi: dict[str, PathIntegration]) -> str:
+    """The learned-vs-NeuroSLAM check, on the runs without templates, where nothing but the cells and the
+    odometry moves: each system's map is at most ``NOVT_MARGIN_PCT`` % of the path worse than the VO, the
+    learned map no worse than NeuroSLAM's by more than that, and the learned cells' decoded heading and
+    grid position stray from the odometry they integrate no further than NeuroSLAM's CANNs' do (plus
+    ``PI_MARGIN``). ``pi`` holds each system's ``path_integration`` (``learned``, ``neuroslam``). One line,
+    starting PASS or FAIL."""
     by = {(_system(r), r["trajectory"]): r for r in rows}
     vo = by[("learned", "vo")]["rmse_pct"]
     learned, neuro = by[("learned-novt", "expmap")]["rmse_pct"], by[("neuroslam-novt", "expmap")]["rmse_pct"]
-    ok = learned <= vo + NOVT_MARGIN_PCT and neuro <= vo + NOVT_MARGIN_PCT and learned <= neuro + NOVT_MARGIN_PCT
-    return (f"{'PASS' if ok else 'FAIL'} cells check (no vt): learned map {learned:.2f} %, NeuroSLAM map "
-            f"{neuro:.2f} %, VO {vo:.2f} % of the path (each map within {NOVT_MARGIN_PCT:g} % of the VO, "
-            f"learned within {NOVT_MARGIN_PCT:g} % of NeuroSLAM)")
+    maps_ok = learned <= vo + NOVT_MARGIN_PCT and neuro <= vo + NOVT_MARGIN_PCT and learned <= neuro + NOVT_MARGIN_PCT
+    a, b = pi["learned"], pi["neuroslam"]
+    pi_ok = a.heading_deg <= b.heading_deg + PI_MARGIN[0] and a.grid_cells <= b.grid_cells + PI_MARGIN[1]
+    return (f"{'PASS' if maps_ok and pi_ok else 'FAIL'} cells check (no vt): learned map {learned:.2f} %, "
+            f"NeuroSLAM map {neuro:.2f} %, VO {vo:.2f} % of the path (each map within {NOVT_MARGIN_PCT:g} % of "
+            f"the VO, learned within {NOVT_MARGIN_PCT:g} % of NeuroSLAM); decoded states from their odometry, "
+            f"RMS: learned {a.heading_deg:.2f} deg, {a.grid_cells:.2f} cells, NeuroSLAM {b.heading_deg:.2f} deg, "
+            f"{b.grid_cells:.2f} cells (learned no further, within {PI_MARGIN[0]:g} deg and {PI_MARGIN[1]:g} cells)")
 
 
 def _write_table(path: Path, rows: list[dict[str, Any]], check: str = "") -> None:
