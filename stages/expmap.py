@@ -130,18 +130,20 @@ class ExpmapParams:
     README, "Loop closure on several routes")."""
 
     near_alternates: bool = True
-    """With /vt/match and ``verify``: the nodes of the alternate templates (``alternate_ids``: other templates the view
-    also fits) count as near candidates too, never as far ones. Where a view repeats, the best template
-    is often another repetition's while the place the map is at fits nearly as well; with this the map
-    stays on the earlier visit's nodes there instead of leaving them (corridor ring, README)."""
+    """With /vt/match and ``verify``: the nodes of the alternate templates (``alternate_ids``: other
+    templates the view also fits) count as near candidates too, never as far ones. Where a view repeats,
+    the best template is often another repetition's while the place the map is at fits nearly as well;
+    with this the map stays on the earlier visit's nodes there instead of leaving them (corridor ring,
+    README)."""
 
     cells_far: bool = False
     """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
     default: the cells integrate the same odometry as the map, so a far match is the torus aliasing or the
-    cells' own drift, never evidence the map lacks. On the 30 routes and seeds of the README's battery
-    every such closure but a handful was false (2 m / 30 degrees), and they made no-``vt`` maps up to
-    1.8 % of the path worse than the VO; without them the maps are within -0.6..+0.1 %. Near matches
-    (``near_xy_cells``) are re-entered either way. On for cells that carry an outside cue."""
+    cells' own drift, never evidence the map lacks. Verified like template matches they were still false
+    (corridor-ring seed 1: the 4 accepted joined places 20-30 m apart) and made the README battery's
+    no-``vt`` maps up to 1.78 % of the path worse than the VO; without them the maps are within
+    -0.56..+0.09 %. Near matches (``near_xy_cells``) are re-entered either way. On for cells that carry
+    a cue from outside the odometry (the tests' ideal cells decode the true pose)."""
 
     near_xy_cells: float = 1.0
     """``near_xy`` without /vt/match (VO units), also the node spacing there: cell states match a stretch

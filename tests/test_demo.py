@@ -58,7 +58,7 @@ def test_demo_maps_beat_vo_with_true_closures_and_the_cells_check_holds(demo_dir
         assert novt["false_closures"] == 0 and novt["rmse_pct"] <= vo["rmse_pct"] + NOVT_MARGIN_PCT, novt
     assert rows[("learned-novt", "expmap")]["rmse_pct"] <= rows[("neuroslam-novt", "expmap")]["rmse_pct"] + 2.0
     # The learned cells' decoded states follow the odometry they integrate closer than NeuroSLAM's CANNs
-    # (whose packets lag their input: tens of degrees of heading on this route).
+    # (whose head-direction packet turns about 7 % less than its input: tens of degrees on this route).
     pi = {name: path_integration(demo_dir / f"{name}-novt.mcap") for name in ("learned", "neuroslam")}
     assert pi["learned"].heading_deg < 1.0 < pi["neuroslam"].heading_deg, pi
     assert pi["learned"].grid_cells < pi["neuroslam"].grid_cells, pi
