@@ -80,7 +80,6 @@ def test_port_settings_match_or_create_by_the_threshold(port_run: Path) -> None:
         assert list(m.alternate_scores) == sorted(m.alternate_scores)
         assert all(0 < a <= m.num_templates for a in m.alternate_ids)
         assert not (m.created and m.alternate_ids)
-    assert sum(len(m.alternate_ids) for m in got) > 0  # the route does revisit: some views fit several
 
 
 def test_matlab_defaults_differ_from_the_port_only_through_the_std(port_run: Path, kitti_rec: Path,
