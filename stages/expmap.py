@@ -203,20 +203,24 @@ class ExpmapParams:
     accepted closure: a heading error growing steadily to dyaw over d displaces the end by about
     d dyaw / 2, on top of the drift in length."""
 
-    corr_rate: float = 0.2
+    corr_rate: float = 0.25
     """Share of the distance travelled since the last accepted closure that the odometry may have
-    drifted in length (0.2: the scanline VO's units per metre vary by a factor of two between the
-    carpark's straights and its turns, and its return to the start after 60 m is 15 % off). Wide on
-    purpose: the rival test (``rival_factor``) and the hypothesis tracking, not this gate, keep a
-    repeated place from closing."""
+    drifted in length (the scanline VO's units per metre vary by a factor of two between the carpark's
+    straights and its turns, and its return to the start after 60 m is 15 % off; 0.25, not 0.2: with a
+    camera field of view set 15 % too narrow, figure8's lobes drift apart by more than 0.2 allowed and
+    it closed nothing). Wide on purpose: the rival test (``rival_factor``) and the hypothesis tracking,
+    not this gate, keep a repeated place from closing."""
 
     corr_yaw_deg: float = 10.0
     """A closure may turn the map's current pose by at most ``corr_yaw_deg + corr_turn_rate * turned``
     degrees, ``turned`` the VO's summed absolute yaw change since the last accepted closure."""
 
-    corr_turn_rate: float = 0.15
-    """Yaw error allowed per degree turned (0.15: a VO whose turns are 15 % off still closes; the scanline
-    VO's are about 7 % off on the synthetic routes: 24 degrees after a full loop)."""
+    corr_turn_rate: float = 0.35
+    """Yaw error allowed per degree turned. The scanline VO's turns are about 7 % short on the synthetic
+    routes (24 degrees after a full loop) with the camera's field of view set right, and its yaw gain
+    is that field of view: set 15 % off (README, "Loop closure on several routes"), the turns are 20 %
+    off, and at the earlier 0.15 the carpark routes, corridor-twice and figure8 closed nothing. The
+    rival test and the hypothesis tracking, not this gate, keep precision."""
 
     odo_xy: float = 0.05
     """Pose graph: odometric translation noise, VO units per sqrt(VO unit) travelled."""
