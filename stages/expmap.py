@@ -307,7 +307,8 @@ class ExpmapParams:
 @dataclass(frozen=True)
 class Sequence:
     """Successive far matches under verification: the last matched node, its frame, the implied
-    correction (x, y, z, yaw: node pose minus the map's current pose) and how many agreed so far."""
+    correction (x, y, z, yaw: node pose minus the map's current pose), how many agreed so far, and where
+    the map was (x, y) when it was implied."""
 
     node: int
     frame: int
@@ -318,6 +319,16 @@ class Sequence:
     same stretch of road): it never closes a loop, but while it is being confirmed the place is ambiguous."""
     run: int = 0
     """Successive far-match frames, up to this one, in which this was the only place the view fits."""
+    at: tuple[float, float] = (0.0, 0.0)
+    """The map's pose (x, y) when ``delta`` was implied: a correction that turns the map by ``delta``'s yaw
+    moves each later pose by a rotated share of the way since (``predicted``)."""
+
+    def predicted(self, now: np.ndarray) -> np.ndarray:
+        """The (x, y) correction this hypothesis implies at the map's current pose ``now`` (x, y, ...): the
+        same rigid correction, its rotation about the pose where it was seen, applied to the way since."""
+        c, s = math.cos(self.delta[3]), math.sin(self.delta[3])
+        dx, dy = float(now[0]) - self.at[0], float(now[1]) - self.at[1]
+        return np.array([self.delta[0] + (c - 1.0) * dx - s * dy, self.delta[1] + s * dx + (c - 1.0) * dy])
 
 
 @dataclass
@@ -592,7 +603,7 @@ class ExpmapStage:
             wide_yaw = ctx.corr_yaw_deg + ctx.corr_turn_rate * state.turned
             wide = far & (dxy <= ctx.rival_factor * wide_xy) & (dyaw <= ctx.rival_factor * wide_yaw)
             if self._verify(ctx, state, cand, score, delta, plausible, wide,
-                            self._echoes(ctx, state, cand, age, level), frame):
+                            self._echoes(ctx, state, cand, age, level), frame, now):
                 state.prev_template = template
                 return
         elif fresh and old.any():
@@ -618,7 +629,8 @@ class ExpmapStage:
         return out
 
     def _verify(self, ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, score: np.ndarray,
-                delta: np.ndarray, plausible: np.ndarray, wide: np.ndarray, echo: np.ndarray, frame: int) -> bool:
+                delta: np.ndarray, plausible: np.ndarray, wide: np.ndarray, echo: np.ndarray, frame: int,
+                now: np.ndarray) -> bool:
         """Feed one far match into the hypothesis tracking; True when it completed a verified closure.
 
         Every visit (run of nodes made less than ``unique_gap`` apart) among the candidates is a hypothesis
@@ -650,10 +662,13 @@ class ExpmapStage:
         unique = len(visits) == 1 and bool(acceptable[0])
         explained = np.zeros(len(visits), bool)
         grown: list[Sequence] = []
+        at = (float(now[0]), float(now[1]))
         for h in live:
-            prev = np.array(h.delta)
-            dpos = np.hypot(delta[0, idx] - prev[0], delta[1, idx] - prev[1])
-            dang = np.degrees(np.abs(eg.wrap_angle(delta[3, idx] - prev[3])))
+            # Agreement as rigid corrections: a map turned by the hypothesis's yaw needs, here, its
+            # translation plus the turn of the way travelled since (rotation about where it was seen).
+            want = h.predicted(now)
+            dpos = np.hypot(delta[0, idx] - want[0], delta[1, idx] - want[1])
+            dang = np.degrees(np.abs(eg.wrap_angle(delta[3, idx] - h.delta[3])))
             fits = (dpos <= ctx.seq_xy) & (dang <= ctx.seq_yaw_deg)
             explained[np.unique(member[idx[fits]])] = True
             agree = fits & (cand[idx] != h.node)
@@ -661,7 +676,7 @@ class ExpmapStage:
                 sel = idx[agree]
                 i = int(sel[np.lexsort((dpos[agree], score[sel]))[0]])
                 grown.append(Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), h.count + 1,
-                                      bool(acceptable[member[i]]), h.run + 1 if unique else 0))
+                                      bool(acceptable[member[i]]), h.run + 1 if unique else 0, at))
             elif fits.any():
                 grown.append(h)  # the same node again: no new evidence either way
             else:
@@ -669,7 +684,7 @@ class ExpmapStage:
         for v in np.flatnonzero(~explained):
             i = self._best(visits[v], score, delta)
             grown.append(Sequence(int(cand[i]), frame, tuple(float(x) for x in delta[:, i]), 1, bool(acceptable[v]),
-                                  int(unique)))
+                                  int(unique), at))
         state.hyps = tuple(grown)
         in_a_row = [h for h in grown if h.old and h.run >= ctx.seq_matches]
         only_live = [h for h in grown if h.old and h.count >= ctx.seq_matches and len(grown) == 1]

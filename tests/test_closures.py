@@ -289,6 +289,25 @@ def test_alternates_from_the_stretch_just_behind_change_nothing() -> None:
     assert young.graph.num_nodes < plain_state.graph.num_nodes  # type: ignore[attr-defined]
 
 
+def test_a_vo_whose_turns_are_a_fifth_short_still_closes() -> None:
+    """The square route with the VO's turns 20 % short and no other yaw error (a camera field of view set
+    15 % off, on top of the scanline VO's own 7 %): back at the start the map's yaw is 72 degrees off
+    after 288 degrees turned. The default odometric gate (``corr_turn_rate`` 0.35) takes the true
+    closure; the earlier 0.15 allowed 10 + 0.15 x 288 = 53 degrees and refused it."""
+    truth, lap_s, frames = _route({})
+    short = []
+    for f in frames:
+        o = f.messages["/vo/odometry"]
+        gain = replace(o, yaw_rot_v_rad=0.8 * (o.yaw_rot_v_rad - 0.002))  # _route's bias removed
+        short.append(replace(f, messages={**f.messages, "/vo/odometry": gain}))
+    state, _traj = _run(short)
+    links = _long_links(state, truth)
+    assert state.accepted >= 1 and links  # type: ignore[attr-defined]
+    assert all(d < 2.0 for _a, _b, d in links), links
+    narrow, _ = _run(short, corr_turn_rate=0.15)
+    assert narrow.accepted == 0  # type: ignore[attr-defined]
+
+
 def _aliased_ring(side2: float) -> tuple[np.ndarray, list[int], list[FrameInputs]]:
     """A corridor-like ring: a 20 x 20 square whose sides all look alike (a door every 4 units, four
     templates repeating along every side), with distinctive corners (a template per corner and turn
