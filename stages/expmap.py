@@ -399,7 +399,7 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2  # 2: alternates, cells_far, rigid agreement (a replay of an older map notes it)
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),
@@ -538,10 +538,11 @@ class ExpmapStage:
 
     def _candidates(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray,
                     vt: VtMatch | None, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Nodes the place recognition proposes, their eq. 14 scores, and which of them may close a loop
-        from afar: the current template's nodes (with ``near_alternates``, also the alternate templates'
-        nodes, which may only be re-entered near), or (without templates) the nodes whose cells score
-        below ``threshold``."""
+        """Nodes the place recognition proposes, their eq. 14 scores, and which of them are its own choice
+        rather than an alternate's (only those may close a loop from afar): the current template's nodes
+        (with ``near_alternates``, also the alternate templates' nodes), or (without templates) the nodes
+        whose cells score below ``threshold``, all its own (``cells_far`` decides whether they may close
+        from afar)."""
         g = state.graph
         if vt is None:
             s = eg.scores(g.cells[:, : g.num_nodes], cells, ctx.mu_gc, ctx.mu_hdc, ctx.cells_per_ring)

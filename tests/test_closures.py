@@ -231,14 +231,10 @@ def test_verified_map_rejects_every_planted_match_and_keeps_the_true_ones() -> N
     assert clean_state.accepted >= 1 and all(d < 2.0 for *_x, d in _long_links(clean_state, truth))
 
 
-def _with_alternates(frames: list[FrameInputs], vts: dict[int, VtMatch]) -> list[FrameInputs]:
-    """``frames`` with the /vt/match of each frame in ``vts`` replaced."""
-    out = []
-    for f in frames:
-        if f.frame in vts:
-            f = replace(f, messages={**f.messages, "/vt/match": vts[f.frame]})
-        out.append(f)
-    return out
+def _with_messages(frames: list[FrameInputs], topic: str, by_frame: dict[int, object]) -> list[FrameInputs]:
+    """``frames`` with the ``topic`` message of each frame in ``by_frame`` replaced."""
+    return [replace(f, messages={**f.messages, topic: by_frame[f.frame]}) if f.frame in by_frame else f
+            for f in frames]
 
 
 def test_alternate_templates_hold_the_map_on_the_earlier_visit() -> None:
@@ -261,7 +257,7 @@ def test_alternate_templates_hold_the_map_on_the_earlier_visit() -> None:
     clean = on_lap1(*_run(frames))
     assert clean.sum() >= 10  # the unplanted map holds the first lap's nodes here (up to the next corner)
     for near_alternates in (True, False):
-        state, traj = _run(_with_alternates(frames, vts), near_alternates=near_alternates)
+        state, traj = _run(_with_messages(frames, "/vt/match", vts), near_alternates=near_alternates)
         held = on_lap1(state, traj)[clean]
         assert all(d < 2.0 for *_x, d in _long_links(state, truth))
         if near_alternates:
@@ -281,11 +277,11 @@ def test_alternates_from_the_stretch_just_behind_change_nothing() -> None:
         if vt.template_id > 1:
             vts[f.frame] = replace(vt, alternate_ids=(vt.template_id - 1,))
     plain_state, plain = _run(frames)
-    alt_state, alt = _run(_with_alternates(frames, vts))
+    alt_state, alt = _run(_with_messages(frames, "/vt/match", vts))
     assert alt.node_id == plain.node_id  # type: ignore[attr-defined]
     assert alt_state.graph.num_nodes == plain_state.graph.num_nodes  # type: ignore[attr-defined]
     # Without the age rule the same alternates would be re-entered: the check above can fail.
-    young, _t = _run(_with_alternates(frames, vts), min_loop=0.0)
+    young, _t = _run(_with_messages(frames, "/vt/match", vts), min_loop=0.0)
     assert young.graph.num_nodes < plain_state.graph.num_nodes  # type: ignore[attr-defined]
 
 
@@ -295,11 +291,9 @@ def test_a_vo_whose_turns_are_a_fifth_short_still_closes() -> None:
     after 288 degrees turned. The default odometric gate (``corr_turn_rate`` 0.35) takes the true
     closure; the earlier 0.15 allowed 10 + 0.15 x 288 = 53 degrees and refused it."""
     truth, lap_s, frames = _route({})
-    short = []
-    for f in frames:
-        o = f.messages["/vo/odometry"]
-        gain = replace(o, yaw_rot_v_rad=0.8 * (o.yaw_rot_v_rad - 0.002))  # _route's bias removed
-        short.append(replace(f, messages={**f.messages, "/vo/odometry": gain}))
+    odo = {f.frame: f.messages["/vo/odometry"] for f in frames}
+    short = _with_messages(frames, "/vo/odometry",  # _route's 0.002 rad/frame bias removed
+                           {k: replace(o, yaw_rot_v_rad=0.8 * (o.yaw_rot_v_rad - 0.002)) for k, o in odo.items()})
     state, _traj = _run(short)
     links = _long_links(state, truth)
     assert state.accepted >= 1 and links  # type: ignore[attr-defined]
