@@ -3,7 +3,7 @@ backends, with and without templates, scored against ground truth; prints the RE
 
 Usage:
     python benchmarks/closure_battery.py [-o DIR] [--routes R,R] [--seeds 1,2,3,5] [--jobs 2]
-                                         [--replay] [--set expmap.NAME=VALUE ...]
+                                         [--cruise M] [--replay] [--set expmap.NAME=VALUE ...]
 
 Per route and seed, in DIR (default /tmp/closure-battery): ``pipeline synth``, ``ingest``, ``run --stages
 vo`` (the route's preset), then four maps from that VO, ``vt,hdcn,gcn,expmap`` and ``hdcn,gcn,expmap``
@@ -11,10 +11,13 @@ with ``ann`` and with ``neuroslam``, each evaluated with ``pipeline eval --json`
 DIR are kept (delete DIR to start over). ``--set`` maps go to ``*-set.mcap`` beside the defaults'
 (which stay as they are); ``--replay`` reruns only ``expmap`` on the four default maps into
 ``*-replay.mcap`` (layered on them; the other stages do not depend on its parameters, so the result is
-what a whole run gives): the fast path when tuning ``--set expmap.*`` over every route at once. A route
+what a whole run gives): the fast path when tuning ``--set expmap.*`` over every route at once.
+``--cruise M`` renders every route at M metres per frame on its straights (``pipeline synth --cruise``;
+tags gain ``-cM``) and runs the VO with the ramp frames that rendering's ``meta.json`` gives. A route
 and seed takes 1-3 minutes of one core for the whole chain, about 10 s replayed.
 
-Prints one table row per route and seed (VO and map RMSE, map / VO, closures and false ones, precision,
+Prints one table row per route and seed (VO and map RMSE, map / VO, the oracle's / VO (``pipeline eval
+--oracle``: the VO with a ground-truth closure at every revisit frame), closures and false ones, precision,
 revisit recall, the no-template maps against the VO in % of path for both backends), the spread per
 route, whether both backends gave the same map with templates, and the totals the goals are stated in.
 """
@@ -52,9 +55,10 @@ def _backends(name: str) -> list[str]:
     return ["--set", f"hdcn.backend={name}", "--set", f"gcn.backend={name}"]
 
 
-def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str]) -> str:
-    """Run (or replay) one route and seed into ``out``; returns its tag."""
-    tag = f"{route}-s{seed}"
+def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str], cruise: float | None = None) -> str:
+    """Run (or replay) one route and seed into ``out`` (at the route's own speed, or ``cruise`` metres per
+    frame); returns its tag."""
+    tag = f"{route}-s{seed}" + ("" if cruise is None else f"-c{cruise:g}")
     log = out / f"{tag}.log"
     preset = ["--preset", f"synth-{route}"]
     vo = out / f"{tag}-vo.mcap"
@@ -62,11 +66,16 @@ def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str])
         frames = out / tag
         if frames.exists():
             shutil.rmtree(frames)
-        _call(["synth", "--route", route, "--seed", str(seed), "-o", str(frames)], log)
+        speed = [] if cruise is None else ["--cruise", repr(cruise)]
+        _call(["synth", "--route", route, "--seed", str(seed), *speed, "-o", str(frames)], log)
+        ramps = []
+        if cruise is not None:  # the preset's ramp frames are those of the route's own speed
+            key_points = json.loads((frames / "meta.json").read_text())["vo"]["key_points"]
+            ramps = ["--set", f"vo.key_points=[{','.join(str(k) for k in key_points)}]"]
         images = out / f"{tag}.mcap"
         _call(["ingest", str(frames), "--times", str(frames / "times.txt"), "--gt", str(frames / "groundtruth_tum.txt"),
                "--gt-format", "tum", "-o", str(images), "--force"], log)
-        _call(["run", str(images), *preset, "--stages", "vo", "-o", str(vo)], log)
+        _call(["run", str(images), *preset, "--stages", "vo", *ramps, "-o", str(vo)], log)
         shutil.rmtree(frames)
     for kind, (stages, backend) in KINDS.items():
         # The defaults' maps are kept as {tag}-{kind}.mcap; runs with --set go beside them, so a later run
@@ -82,7 +91,8 @@ def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str])
             rec = out / f"{tag}-{kind}-set.mcap"
             _call(["run", str(vo), *preset, "--stages", stages, *_backends(backend), "-o", str(rec), "--force", *extra],
                   log)
-        _call(["eval", str(rec), "--json", str(out / f"{tag}-{kind}.json"), "--force"], log)
+        oracle = ["--oracle"] if kind == "map" else []  # the VO's alone: the same for every kind
+        _call(["eval", str(rec), "--json", str(out / f"{tag}-{kind}.json"), "--force", *oracle], log)
     return tag
 
 
@@ -92,9 +102,9 @@ def _rows(path: Path) -> tuple[dict, dict]:
 
 
 def report(out: Path, tags: list[str]) -> None:
-    print("| route, seed | frames / path | VO RMSE m (%) | map RMSE m (%) | x VO | closures (false) | precision "
-          "| revisit recall | no `vt`: map % - VO %, ann / neuroslam |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| route, seed | frames / path | VO RMSE m (%) | map RMSE m (%) | x VO | oracle x VO | closures (false) "
+          "| precision | revisit recall | no `vt`: map % - VO %, ann / neuroslam |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     spread: dict[str, list[float]] = {}
     closures = false = runs = 0
     worst_novt, differ = -1e9, []
@@ -103,6 +113,8 @@ def report(out: Path, tags: list[str]) -> None:
         _, mn = _rows(out / f"{tag}-map-ns.json")
         novt = [_rows(out / f"{tag}-{k}.json")[1]["rmse_pct"] - vo["rmse_pct"] for k in ("novt", "novt-ns")]
         x = m["rmse_m"] / vo["rmse_m"]
+        bound = m.get("oracle")
+        ox = "--" if not bound else f"{bound['rmse_m'] / bound['vo_rmse_m']:.2f}"
         spread.setdefault(tag.rsplit("-s", 1)[0], []).append(x)
         for run in (m, mn):
             runs += 1
@@ -114,7 +126,7 @@ def report(out: Path, tags: list[str]) -> None:
         prec = "--" if not m["closures"] else f"{m['closure_precision']:.3f}"
         rec = "--" if m["revisit_recall"] is None else f"{m['revisit_recall']:.2f}"
         print(f"| {tag} | {vo['frames']} / {vo['path_length_m']:.0f} m | {vo['rmse_m']:.2f} ({vo['rmse_pct']:.2f}) "
-              f"| {m['rmse_m']:.2f} ({m['rmse_pct']:.2f}) | {x:.2f} | {m['closures']} ({m['false_closures']}) | {prec} "
+              f"| {m['rmse_m']:.2f} ({m['rmse_pct']:.2f}) | {x:.2f} | {ox} | {m['closures']} ({m['false_closures']}) | {prec} "
               f"| {rec} | {novt[0]:+.2f} / {novt[1]:+.2f} |")
     print()
     for route, xs in spread.items():
@@ -130,6 +142,8 @@ def main() -> None:
     ap.add_argument("--routes", default=",".join(ROUTES))
     ap.add_argument("--seeds", default="1,2,3,5")
     ap.add_argument("--jobs", type=int, default=2, help="route/seed pairs at once (each runs one process at a time)")
+    ap.add_argument("--cruise", type=float, default=None,
+                    help="render every route at this speed on its straights, metres per frame")
     ap.add_argument("--replay", action="store_true", help="rerun only expmap on the recorded maps")
     ap.add_argument("--set", action="append", default=[], metavar="STAGE.NAME=VALUE", help="passed to every map run")
     a = ap.parse_args()
@@ -138,7 +152,7 @@ def main() -> None:
     extra = [x for s in a.set for x in ("--set", s)]
     pairs = [(r, int(s)) for r in a.routes.split(",") for s in a.seeds.split(",")]
     with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
-        futures = [pool.submit(route_seed, out, r, s, a.replay, extra) for r, s in pairs]
+        futures = [pool.submit(route_seed, out, r, s, a.replay, extra, a.cruise) for r, s in pairs]
         tags = []
         for (r, s), f in zip(pairs, futures):
             tags.append(f.result())

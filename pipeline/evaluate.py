@@ -415,3 +415,68 @@ def score_closures(node_frame: np.ndarray, link_from: np.ndarray, link_to: np.nd
     near = np.linalg.norm(gx[ni] - gx[fi], axis=1) <= CLOSURE_DIST_M
     recalled = revisit & earlier & near
     return ClosureScore(lf[keep], lt[keep], true, int(np.count_nonzero(revisit)), int(np.count_nonzero(recalled)))
+
+
+# 8. Oracle bound. What perfect place recognition would give over the same odometry: the VO's pose at
+#    every frame, chained by their relative poses (the map's link convention), plus a closure from every
+#    frame to the nearest frame more than ``gap`` frames earlier that the ground truth puts within
+#    ``ORACLE_DIST_M`` and ``ORACLE_YAW_DEG``, measuring the ground truth's relative pose (in VO units:
+#    metres over the VO's Sim(3) alignment scale), solved with the run's own pose graph and noise model.
+#    Its RMSE (aligned as the table) is what perfect place recognition gives over this odometry under
+#    that model. It is a reference, not a bound: the VO's distortion of a stretch driven once stays in
+#    it, and a revisit keeps its own odometry, where a map that re-enters the first visit's nodes drops it.
+
+ORACLE_DIST_M = 1.0
+ORACLE_YAW_DEG = 20.0
+
+
+def yaw_of(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Heading of each body's forward axis about +z, radians."""
+    f = forward_axes(quat_xyzw)
+    return np.arctan2(f[:, 1], f[:, 0])
+
+
+def relative_links(xyz_a: np.ndarray, yaw_a: np.ndarray, xyz_b: np.ndarray, yaw_b: np.ndarray) -> np.ndarray:
+    """(4, n) link geometry ``(d_xy, d_z, heading, facing)`` of each pose b in its pose a's frame (the experience
+    map's convention, ``stages.expmap_graph.link_geometry``)."""
+    d = np.asarray(xyz_b, dtype=np.float64) - np.asarray(xyz_a, dtype=np.float64)
+    yaw_a = np.asarray(yaw_a, dtype=np.float64)
+    c, s = np.cos(yaw_a), np.sin(yaw_a)
+    lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    facing = np.pi - (np.pi - (np.asarray(yaw_b, dtype=np.float64) - yaw_a)) % (2.0 * np.pi)
+    return np.stack([np.hypot(lx, ly), d[:, 2], np.arctan2(ly, lx), facing])
+
+
+def chain_links(xyz: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(4, n - 1) link geometry from each pose to the next (``relative_links``)."""
+    return relative_links(xyz[:-1], yaw[:-1], xyz[1:], yaw[1:])
+
+
+def oracle_closures(frames: np.ndarray, gt_xyz: np.ndarray, gt_fwd: np.ndarray, *, gap: int = CLOSURE_GAP_FRAMES,
+                    dist: float = ORACLE_DIST_M, yaw_deg: float = ORACLE_YAW_DEG, chunk: int = 1024
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Definition 8's closures over poses in frame order: (later, earlier) index pairs, one per pose that has
+    an earlier pose more than ``gap`` frames before it within ``dist`` metres and ``yaw_deg`` (the nearest).
+    Blocks of ``chunk`` rows keep the pairwise test's memory bounded."""
+    frames = np.asarray(frames, dtype=np.int64)
+    gt_xyz, gt_fwd = np.asarray(gt_xyz, dtype=np.float64), np.asarray(gt_fwd, dtype=np.float64)
+    cos_min = math.cos(math.radians(yaw_deg))
+    later, earlier = [], []
+    for a in range(0, len(frames), chunk):
+        rows = np.arange(a, min(a + chunk, len(frames)))
+        d = np.linalg.norm(gt_xyz[rows, None, :] - gt_xyz[None, :, :], axis=2)
+        ok = (d <= dist) & (gt_fwd[rows] @ gt_fwd.T >= cos_min) & (frames[None, :] < frames[rows, None] - gap)
+        d[~ok] = np.inf
+        best = np.argmin(d, axis=1)
+        hit = np.isfinite(d[np.arange(len(rows)), best])
+        later.append(rows[hit])
+        earlier.append(best[hit])
+    if not later:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.concatenate(later).astype(np.int64), np.concatenate(earlier).astype(np.int64)
+
+
+def aligned_rmse(est_xyz: np.ndarray, ref_xyz: np.ndarray, align: str = "sim3") -> float:
+    """RMSE of ``est_xyz`` against ``ref_xyz`` (paired rows) after its own Umeyama alignment."""
+    s = umeyama(np.asarray(est_xyz, dtype=np.float64), np.asarray(ref_xyz, dtype=np.float64), align == "sim3")
+    return rms(translation_errors(s.apply_points(np.asarray(est_xyz, dtype=np.float64)), ref_xyz))

@@ -538,3 +538,85 @@ def test_eval_reports_closures_from_the_final_graph(tmp_path: Path) -> None:
     code, _o, stderr = _cli("eval", path, "--plot", tmp_path / "p.png")
     assert code == 0, stderr
     assert (tmp_path / "p.png").stat().st_size > 0
+
+
+# --- the oracle bound (pipeline.evaluate 8) ------------------------------------------------------------
+
+def test_chain_links_place_the_poses_back() -> None:
+    from stages import expmap_graph as eg
+
+    rng = np.random.default_rng(3)
+    xyz = np.cumsum(rng.normal(0, 1, (40, 3)), axis=0)
+    yaw = np.cumsum(rng.normal(0, 0.8, 40))
+    geom = ev.chain_links(xyz, yaw)
+    pose = np.array([*xyz[0], yaw[0]])
+    for k in range(39):
+        pose = eg.place(pose, geom[:, k])
+        np.testing.assert_allclose(pose[:3], xyz[k + 1], atol=1e-9)
+        assert abs(eg.wrap_angle(float(pose[3] - yaw[k + 1]))) < 1e-9
+
+
+def test_oracle_closes_every_revisit_onto_its_first_visit() -> None:
+    frames, xyz, quat = _two_laps()
+    later, earlier = ev.oracle_closures(frames, xyz, ev.forward_axes(quat))
+    # Lap 2 lies on lap 1 (0 m); frame 49 is 1 m of chord and 7.2 degrees from frame 0, 49 frames later.
+    assert later.tolist() == [49, *range(LAP, 2 * LAP)]
+    assert earlier.tolist() == [0, *range(LAP)]
+    # Facing the other way is no closure (lap 2 reversed: only each lap's end onto its own start).
+    back = _quats(np.array([_rot("z", 2 * math.pi * k / LAP + (math.pi if k >= LAP else 0.0)) for k in frames]))
+    assert ev.oracle_closures(frames, xyz, ev.forward_axes(back))[0].tolist() == [49, 99]
+    # Nor is a pose closer in time than the gap: at 60 frames, only frame 99 onto frame 0 (1 m, 99 later).
+    later, earlier = ev.oracle_closures(frames, xyz, ev.forward_axes(quat), gap=60)
+    assert (later.tolist(), earlier.tolist()) == ([99], [0])
+
+
+def _oracle_run(path: Path, turn_gain: float) -> Path:
+    """Two laps of the circle as ground truth; the VO at half scale turning ``turn_gain`` times the truth
+    (so its laps drift apart); the map is the VO."""
+    frames, xyz, quat = _two_laps()
+    yaw = turn_gain * 2 * math.pi * frames / LAP
+    chord = np.linalg.norm(xyz[1] - xyz[0])  # each step is a chord, along the mean of its two headings
+    mid = 0.5 * (yaw[:-1] + yaw[1:])
+    steps = 0.5 * chord * np.column_stack([np.cos(mid), np.sin(mid), np.zeros(len(mid))])
+    vo = np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
+    times = T0 + DT * frames
+    with RecordingWriter(path, force=True) as out:
+        for topic in ("/groundtruth/pose", "/vo/pose"):
+            out.add_channel(topic, PoseInFrame)
+        out.add_channel("/expmap/trajectory", Trajectory)
+        for k in frames:
+            t = int(times[k])
+            out.write("/groundtruth/pose", PoseInFrame(t, "world", Pose(Vector3(*xyz[k]), Quaternion(*quat[k]))), k, t)
+            out.write("/vo/pose", PoseInFrame(t, "odom", Pose(Vector3(*vo[k]), Quaternion.from_yaw(yaw[k]))), k, t)
+        out.write("/expmap/trajectory", Trajectory(
+            frame=int(frames[-1]), timestamp=int(times[-1]), frames=tuple(frames.tolist()),
+            timestamps=tuple(int(t) for t in times), x=tuple(vo[:, 0]), y=tuple(vo[:, 1]), z=tuple(vo[:, 2]),
+            yaw=tuple(yaw.tolist()), node_id=tuple(frames.tolist())), int(frames[-1]), int(times[-1]))
+    return path
+
+
+def test_eval_oracle_solves_the_vo_with_ground_truth_closures(tmp_path: Path) -> None:
+    js = tmp_path / "o.json"
+    # A VO that is the truth at half scale: with the closures it is still the truth (Sim(3) RMSE 0).
+    code, stdout, stderr = _cli("eval", _oracle_run(tmp_path / "exact.mcap", 1.0), "--oracle", "--json", js)
+    assert code == 0, stderr
+    o = [r for r in json.loads(js.read_text()) if r["trajectory"] == "expmap"][0]["oracle"]
+    assert (o["nodes"], o["closures"]) == (2 * LAP, LAP + 1)
+    assert o["rmse_m"] < 1e-3 and o["vo_rmse_m"] < 1e-6
+    assert "oracle exact" in stdout and f"{LAP + 1} ground-truth closures" in stdout
+    # Turning 10 % short, the VO's second lap spirals off; closing each revisit brings it back.
+    code, stdout, stderr = _cli("eval", _oracle_run(tmp_path / "short.mcap", 0.9), "--oracle", "--json", js, "--force")
+    assert code == 0, stderr
+    rows = json.loads(js.read_text())
+    vo, m = [r for r in rows if r["trajectory"] == "vo"][0], [r for r in rows if r["trajectory"] == "expmap"][0]
+    o = m["oracle"]
+    assert o["vo_rmse_m"] == pytest.approx(vo["rmse_m"]) and o["map_rmse_m"] == pytest.approx(m["rmse_m"])
+    assert vo["rmse_m"] > 1.0 and o["rmse_m"] < 0.25 * vo["rmse_m"]
+    # Without the flag nothing is solved; without revisits the oracle is the VO itself.
+    code, stdout, _e = _cli("eval", tmp_path / "short.mcap")
+    assert code == 0 and "oracle short" not in stdout
+    code, stdout, stderr = _cli("eval", _write_run(tmp_path / "once.mcap"), "--oracle", "--json", js, "--force")
+    assert code == 0, stderr
+    rows = json.loads(js.read_text())
+    o = [r for r in rows if r["trajectory"] == "expmap"][0]["oracle"]
+    assert o["closures"] == 0 and o["rmse_m"] == pytest.approx(o["vo_rmse_m"], rel=1e-6)

@@ -105,6 +105,27 @@ def test_carpark_has_two_floors_ramps_stops_and_loops() -> None:
     assert set(np.unique(seq.views)) == {0, 1, 2, 3}
 
 
+def test_cruise_drives_the_same_route_at_another_speed() -> None:
+    base = make_sequence("carpark")
+    slow = make_sequence("carpark", cruise=0.26)
+    r0, r1 = base.route, slow.route
+    # The same path (same lap length and shape), each straight at the new speed, arcs still yaw-limited.
+    assert r1.lap_length == pytest.approx(r0.lap_length, rel=1e-6)
+    assert r1.speed.max() == pytest.approx(0.26) and r0.speed.max() == pytest.approx(0.4)
+    assert np.degrees(np.abs(np.diff(r1.yaw))).max() <= r1.spec.max_yaw_deg + 1e-9
+    assert 1.1 < r1.lap_frames / r0.lap_frames < 0.4 / 0.26  # the arcs were already slower than 0.26
+    # The overlap past the lap keeps its distance, so the sequence still ends by revisiting the start.
+    assert sq.revisits(slow)[-1]["frames"][1] == r1.frames
+    # The ramps move to later frames, and meta.json says where (the preset's key points no longer hold).
+    kp0, kp1 = sq.key_points(base), sq.key_points(slow)
+    assert len(kp1) == len(kp0) == 4 and all(b > a for a, b in zip(kp0, kp1))
+    meta = sq.meta(slow, "", "")
+    assert meta["vo"]["key_points"] == kp1 and meta["cruise_m_per_frame"] == 0.26
+    assert make_sequence("carpark", cruise=0.4).route.frames == r0.frames
+    with pytest.raises(ValueError, match="cruise must be a positive"):
+        make_sequence("carpark", cruise=0.0)
+
+
 # --- renderer geometry -----------------------------------------------------------------------------
 
 def _hall_renderer() -> Renderer:
@@ -275,6 +296,11 @@ def test_cli(tmp_path: Path) -> None:
     assert res.exit_code == 1 and "error:" in res.output and "--force" in res.output
     res = CliRunner().invoke(main, ["synth", "--frames", "0", "-o", str(tmp_path / "x")])
     assert res.exit_code == 1 and "frames must be at least 1" in res.output
+    res = CliRunner().invoke(main, ["synth", "--route", "figure8", "--cruise", "-0.1", "-o", str(tmp_path / "y")])
+    assert res.exit_code == 1 and "cruise must be a positive" in res.output
+    res = CliRunner().invoke(main, ["synth", "--route", "figure8", "--frames", "3", "--cruise", "0.25", "-o",
+                                    str(tmp_path / "z")])
+    assert res.exit_code == 0 and json.loads((tmp_path / "z" / "meta.json").read_text())["cruise_m_per_frame"] == 0.25
     from pipeline.commands import synth as synth_command
 
     assert synth_command._ROUTES == sq.ROUTE_NAMES  # spelled out there so --help imports nothing

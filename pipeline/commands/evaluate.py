@@ -5,6 +5,7 @@ The numbers are defined in ``pipeline.evaluate``; trajectories are read by ``pip
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -20,6 +21,23 @@ ASSOCIATIONS = ("auto", "frame", "time")
 TRAJECTORY_KINDS = ("vo", "expmap")
 GRAPH_TOPIC = topics.EXPMAP_GRAPH
 TRAJECTORY_TOPIC = topics.EXPMAP_TRAJECTORY
+
+
+@dataclass(frozen=True)
+class Oracle:
+    """Definition 8 of ``pipeline.evaluate``: the run's VO with a ground-truth closure at every revisit frame,
+    solved with the run's pose graph and noise model, against the map and the VO at the same frames."""
+
+    nodes: int
+    """Poses in the oracle graph: the frames that have VO, map and ground-truth poses."""
+    closures: int
+    """Ground-truth closures added (one per frame with an earlier frame at the same place)."""
+    rmse_m: float
+    """The solved oracle graph's RMSE over those frames, metres (Sim(3) or SE(3), as the table)."""
+    map_rmse_m: float
+    """The run's map at the same frames, metres."""
+    vo_rmse_m: float
+    """The run's VO at the same frames, metres."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +66,7 @@ class Row:
     false_closures: int | None = None
     closure_precision: float | None = None
     revisit_recall: float | None = None
+    oracle: Oracle | None = None
 
     def percent(self, value: float) -> float:
         return 100.0 * value / self.path_length_m if self.path_length_m > 0 else math.nan
@@ -64,6 +83,8 @@ class Row:
             "scale": self.scale, "closures": self.closures, "false_closures": self.false_closures,
             "closure_precision": self.closure_precision, "revisit_recall": self.revisit_recall,
         }
+        if self.oracle is not None:
+            out["oracle"] = dataclasses.asdict(self.oracle)
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
 
 
@@ -122,6 +143,55 @@ def _closures(rec: Any, gt: Any, gap: int) -> Any | None:
         return None
     return ev.score_closures(np.asarray(graph.node_frame), lf, lt, active[0], active[1], frames, gt.poses.xyz,
                              gt.poses.quat_xyzw, gap=gap)
+
+
+def _oracle(rec: Any, gt: Any, vo: Any, expmap: Any, gap: int, align: str) -> Oracle | None:
+    """Definition 8 of ``pipeline.evaluate`` for one run (None without a graph, a VO or enough poses)."""
+    import numpy as np
+
+    from pipeline import config
+    from pipeline import evaluate as ev
+    from stages import pose_graph as pg
+    from stages.expmap import ExpmapParams
+
+    if vo is None:
+        return None
+    frames = np.unique(vo.frames[vo.frames >= 0])
+    for poses in (gt.poses, expmap):
+        frames = frames[np.isin(frames, poses.frames)]
+    if len(frames) < ev.MIN_PAIRS:
+        return None
+
+    def at(poses: Any) -> Any:
+        order = np.argsort(poses.frames, kind="stable")
+        return poses.take(order[np.searchsorted(poses.frames[order], frames)])
+
+    g, v, m = at(gt.poses), at(vo), at(expmap)
+    later, earlier = ev.oracle_closures(frames, g.xyz, ev.forward_axes(g.quat_xyzw), gap=gap)
+    n, k = len(frames), len(later)
+    recorded = rec.metadata.get("pipeline.stage.expmap", {}).get("params")
+    try:
+        params = config.params_from_json(ExpmapParams, "expmap", recorded) if recorded else ExpmapParams()
+    except config.ConfigError as exc:
+        raise PipelineError(f"{rec.path}: --oracle: {exc}") from None
+    yaw, gyaw = ev.yaw_of(v.quat_xyzw), ev.yaw_of(g.quat_xyzw)
+    try:
+        units = 1.0 / ev.umeyama(v.xyz, g.xyz, True).scale  # VO units per metre
+    except ValueError as exc:
+        raise PipelineError(f"{rec.path}: --oracle: {exc}") from None
+    seen = ev.relative_links(g.xyz[later], gyaw[later], g.xyz[earlier], gyaw[earlier])
+    seen[:2] *= units
+    geom = np.concatenate([ev.chain_links(v.xyz, yaw), seen], axis=1)
+    link_from = np.concatenate([np.arange(n - 1), later])
+    link_to = np.concatenate([np.arange(1, n), earlier])
+    closure = np.arange(n - 1 + k) >= n - 1
+    pose, _w, _it = pg.optimise(np.vstack([v.xyz.T, yaw]), link_from, link_to, geom, closure, params.noise(),
+                                iterations=max(params.final_iterations, 50))
+    try:
+        return Oracle(nodes=n, closures=k, rmse_m=ev.aligned_rmse(pose[:3].T, g.xyz, align),
+                      map_rmse_m=ev.aligned_rmse(m.xyz, g.xyz, align), vo_rmse_m=ev.aligned_rmse(v.xyz, g.xyz, align))
+    except ValueError as exc:
+        raise PipelineError(f"{rec.path}: --oracle: {exc}") from None
 
 
 def _unique_stems(paths: tuple[Path, ...]) -> list[str]:
@@ -190,10 +260,14 @@ def _check_options(gt: Path | None, gt_format: str | None, gt_times: Path | None
 @click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write the table as JSON rows.")
 @click.option("--closure-gap", type=click.IntRange(min=1), default=30, show_default=True,
               help="A map link joining nodes created more than this many frames apart is a loop closure.")
+@click.option("--oracle", is_flag=True,
+              help="Also solve each run's VO with a ground-truth closure at every revisit frame (the run's own "
+                   "pose graph and noise model) and report its RMSE beside the map's and the VO's: what "
+                   "perfect place recognition would reach over this odometry.")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None, gt_times: Path | None,
             gt_axes: str, align: str, associate_by: str, max_diff: float, export_tum: Path | None,
-            plot_path: Path | None, json_path: Path | None, closure_gap: int, force: bool) -> None:
+            plot_path: Path | None, json_path: Path | None, closure_gap: int, oracle: bool, force: bool) -> None:
     """Align each run's VO and experience-map trajectories to ground truth; print MAE, RMSE, MTE, ATE, RPE.
 
     Every trajectory is aligned separately (Umeyama, Sim(3) by default). Columns: frames, time cost
@@ -255,6 +329,9 @@ def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None,
                 raise PipelineError(f"{path}:{topic}: {exc}") from None
             cost = tj.stage_time_s(rec, ["vo"] if kind == "vo" else None)
             cl = _closures(rec, gt, closure_gap) if kind == "expmap" and by == "frame" else None
+            bound = None
+            if oracle and kind == "expmap" and by == "frame":
+                bound = _oracle(rec, gt, found["vo"][0] if "vo" in found else None, poses, closure_gap, align)
             if cl is not None:
                 segments += _closure_segments(rec, cl, poses, result)
             rows.append(Row(
@@ -266,11 +343,13 @@ def command(runs: tuple[Path, ...], gt_path: Path | None, gt_format: str | None,
                 closures=None if cl is None else cl.closures,
                 false_closures=None if cl is None else cl.false_closures,
                 closure_precision=None if cl is None else cl.closure_precision,
-                revisit_recall=None if cl is None else cl.revisit_recall))
+                revisit_recall=None if cl is None else cl.revisit_recall, oracle=bound))
             exports.append((f"{stem}.{kind}.tum", poses))
             plotted.append((index, kind, label, result.alignment.apply_points(poses.xyz)))
 
     _print_table(rows, align, max_diff)
+    if oracle:
+        _print_oracles(rows)
     if align == "se3":
         click.echo("note: --align se3 keeps each estimate's own units (VO's trans_v has no metric scale), "
                    "so its errors are in those units, not metres", err=True)
@@ -314,6 +393,20 @@ def _print_table(rows: list[Row], align: str, max_diff: float) -> None:
         cells = [line[0].ljust(widths[0]), line[1].ljust(widths[1])]
         cells += [cell.rjust(w) for cell, w in zip(line[2:], widths[2:])]
         click.echo("  ".join(cells).rstrip())
+
+
+def _print_oracles(rows: list[Row]) -> None:
+    for r in rows:
+        if r.trajectory != "expmap":
+            continue
+        o = r.oracle
+        if o is None:
+            click.echo(f"oracle {r.run}: needs the run's VO, its map graph and ground truth by frame")
+            continue
+        ratio = o.rmse_m / o.vo_rmse_m if o.vo_rmse_m > 0 else math.nan
+        click.echo(f"oracle {r.run}: the VO with {o.closures} ground-truth closures over {o.nodes} frames: "
+                   f"RMSE {o.rmse_m:.3f} m ({ratio:.2f} x the VO's {o.vo_rmse_m:.3f} m there); the map "
+                   f"{o.map_rmse_m:.3f} m")
 
 
 def _export(folder: Path | None, exports: list[tuple[str, Any]], force: bool,

@@ -23,10 +23,14 @@ _ROUTES = ("carpark", "corridor", "figure8", "carpark-twin", "corridor-twice", "
                    "carpark-twin 1434, corridor-twice 1322, corridor-ring 2523, carpark-loops 1434]. "
                    "Fewer are the route's first frames; more drive on round the closed route.")
 @click.option("--seed", type=int, default=1, show_default=True, help="Textures and noise (not the route).")
+@click.option("--cruise", type=float, default=None,
+              help="Speed on the straights, metres per frame [default: the route's own: carpark routes 0.4, "
+                   "corridor and corridor-twice 0.14, corridor-ring 0.18, figure8 0.35]. The route is the same; its ramps fall on "
+                   "other frames, so pass the printed vo.key_points to `pipeline run`.")
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
               help="Folder to write (frames, times.txt, groundtruth_tum.txt, groundtruth_kitti.txt, meta.json).")
 @click.option("--force", is_flag=True, help="Replace a non-empty existing folder.")
-def command(route: str, frames: int | None, seed: int, output: Path, force: bool) -> None:
+def command(route: str, frames: int | None, seed: int, cruise: float | None, output: Path, force: bool) -> None:
     """Render a camera sequence of a procedural world with ground truth (deterministic for a seed)."""
     from pipeline.cli import _command_line, _cv_one_thread, _progress
     from pipeline.synth import make_sequence
@@ -35,7 +39,7 @@ def command(route: str, frames: int | None, seed: int, output: Path, force: bool
     _cv_one_thread()
     check_target(output, force)  # before building anything
     try:
-        seq = make_sequence(route, frames, seed)
+        seq = make_sequence(route, frames, seed, cruise=cruise)
     except ValueError as exc:
         raise PipelineError(str(exc)) from None
     with _progress(seq.frames, f"synth {route}") as bar:

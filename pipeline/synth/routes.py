@@ -471,3 +471,14 @@ def _corridor_ring() -> RouteSpec:
 
 ROUTES: dict[str, RouteSpec] = {spec.name: spec for spec in (_carpark(), _corridor(), _figure8(), _carpark_twin(),
                                                               _corridor_twice(), _corridor_ring(), _carpark_loops())}
+
+
+def at_cruise(spec: RouteSpec, cruise: float) -> RouteSpec:
+    """``spec`` driven at ``cruise`` metres per frame on its straights (arcs keep their yaw-rate limit), with
+    its overlap past the lap scaled so the default sequence still ends the same distance past the start.
+    The ramps' frames move with the speed: read ``vo.key_points`` from the sequence's ``meta.json``."""
+    if not (cruise > 0.0 and math.isfinite(cruise)):
+        raise ValueError(f"cruise must be a positive number of metres per frame, got {cruise}")
+    if cruise == spec.cruise:
+        return spec
+    return replace(spec, cruise=cruise, overlap_frames=int(round(spec.overlap_frames * spec.cruise / cruise)))

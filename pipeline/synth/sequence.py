@@ -86,18 +86,22 @@ class Sequence:
             yield ren.render(self.pose(i), int(self.noise_index[i]))
 
 
-def make_sequence(route: str, frames: int | None = None, seed: int = 1, camera: Camera | None = None) -> Sequence:
+def make_sequence(route: str, frames: int | None = None, seed: int = 1, camera: Camera | None = None,
+                  cruise: float | None = None) -> Sequence:
     """The sequence ``route`` (see ``ROUTE_NAMES``): ``frames`` frames (default: the route's own
     length, one lap plus its overlap; fewer is the route's first frames, more drives on round the
     closed route), textures and noise from ``seed``. The route itself never depends on the seed,
-    so the ramp frames a preset names hold for every seed."""
+    so the ramp frames a preset names hold for every seed. ``cruise`` (metres per frame on the
+    straights; default the route's own) drives the same route at another speed
+    (``routes.at_cruise``): its ramp frames then differ from the preset's."""
     if route not in routes.ROUTES:
         raise ValueError(f"unknown route {route!r} (routes: {', '.join(ROUTE_NAMES)})")
     if frames is not None and frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
     if seed < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    return Sequence(routes.sample(routes.ROUTES[route], frames), layout(route), camera or Camera(), seed)
+    spec = routes.ROUTES[route] if cruise is None else routes.at_cruise(routes.ROUTES[route], cruise)
+    return Sequence(routes.sample(spec, frames), layout(route), camera or Camera(), seed)
 
 
 # --- ground truth -------------------------------------------------------------------------------
@@ -253,6 +257,7 @@ def meta(seq: Sequence, command: str, image_names: str) -> dict[str, object]:
         "ceiling_m": seq.layout.ceiling,
         "floors_z_m": list(seq.layout.floors),
         "height_range_m": [round(float(r.z.min()), 6), round(float(r.z.max()), 6)],
+        "cruise_m_per_frame": r.spec.cruise,
         "speed_m_per_frame": {"max": round(float(step.max()), 6) if step.size else 0.0,
                               "mean": round(float(step.mean()), 6) if step.size else 0.0},
         "max_yaw_deg_per_frame": round(float(np.degrees(np.abs(np.diff(r.yaw))).max()), 6) if r.frames > 1
