@@ -231,6 +231,16 @@ class ExpmapParams:
     odo_turn: float = 0.1
     """Pose graph: odometric yaw noise from turning, radians per sqrt(radian) turned."""
 
+    odo_turn_xy: float = 1.0
+    """Pose graph: odometric translation noise from turning, VO units per sqrt(radian) turned (1.25 units
+    for a right angle). The scanline VO reads the image's change as distance, and turning changes the image
+    more than driving straight: fitted per frame against ground truth, every turned radian adds 0.9-1.8
+    units on the carpark and corridor routes (0.1-0.3 on figure8's), so a loop's excess length is mostly
+    in its turns, and the solve should shorten them rather than the straights. 1.0 against 0: carpark-twin
+    0.24-0.33 x the VO against 0.28-0.44 over seeds 1-6, carpark-loops 0.30-0.52 against 0.38-0.54,
+    figure8 0.24-0.36 against 0.23-0.35 (it turns without that excess); on seeds 7 and 8, kept aside,
+    every map improved (README, "Loop closure on several routes")."""
+
     odo_climb_yaw: float = 0.5
     """Pose graph: odometric yaw noise from climbing, radians per sqrt(VO unit) of height change. On ramps
     the scanline VO's yaw drifts (the carpark's two 16 m ramp straights: 35-42 degrees against 0.7 true,
@@ -285,7 +295,7 @@ class ExpmapParams:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "height_gate", "height_rate", "seq_xy",
                      "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg",
-                     "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_climb_yaw", "closure_xy", "closure_yaw",
+                     "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy", "odo_climb_yaw", "closure_xy", "closure_yaw",
                      "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
@@ -298,7 +308,7 @@ class ExpmapParams:
 
     def noise(self) -> pg.LinkNoise:
         """The pose graph's link noise model from these parameters."""
-        return pg.LinkNoise(xy_per_sqrt_unit=self.odo_xy, z_per_sqrt_unit=self.odo_xy,
+        return pg.LinkNoise(xy_per_sqrt_unit=self.odo_xy, xy_per_sqrt_rad=self.odo_turn_xy, z_per_sqrt_unit=self.odo_xy,
                             yaw_per_sqrt_unit=self.odo_yaw, yaw_per_sqrt_rad=self.odo_turn,
                             yaw_per_sqrt_climb=self.odo_climb_yaw, closure_xy=self.closure_xy,
                             closure_yaw=self.closure_yaw, kernel=self.kernel, redescend=self.redescend)
@@ -399,7 +409,7 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
-    VERSION: ClassVar[int] = 2  # 2: alternates, cells_far, rigid agreement (a replay of an older map notes it)
+    VERSION: ClassVar[int] = 3  # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy (a replay of an older map notes it)
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),

@@ -70,6 +70,10 @@ class LinkNoise:
     xy_per_sqrt_unit: float = 0.05
     """Horizontal translation noise, VO units per sqrt(VO unit) travelled."""
 
+    xy_per_sqrt_rad: float = 0.0
+    """Horizontal translation noise from turning, VO units per sqrt(radian) turned: a scanline VO reads the
+    image's change as distance, and a turn changes the image more than a straight of the same length."""
+
     z_per_sqrt_unit: float = 0.05
     """Height noise, VO units per sqrt(VO unit) travelled."""
 
@@ -110,7 +114,7 @@ def link_sigmas(geom: np.ndarray, closure: np.ndarray, noise: LinkNoise) -> np.n
     """(4, k) standard deviations of each link's (x, y, z, yaw) residual."""
     length = np.sqrt(geom[0] ** 2 + geom[1] ** 2) + noise.floor_units
     root = np.sqrt(length)
-    sx = noise.xy_per_sqrt_unit * root
+    sx = np.sqrt(np.square(noise.xy_per_sqrt_unit) * length + np.square(noise.xy_per_sqrt_rad) * np.abs(geom[3]))
     sz = noise.z_per_sqrt_unit * root
     syaw = np.sqrt(np.square(noise.yaw_per_sqrt_unit) * length + np.square(noise.yaw_per_sqrt_rad) * np.abs(geom[3])
                    + np.square(noise.yaw_per_sqrt_climb) * np.abs(geom[1]))

@@ -68,6 +68,39 @@ def test_pose_graph_closes_a_square_loop_exactly_without_noise_in_between() -> N
     assert np.hypot(x[0, n] - x[0, 0], x[1, n] - x[1, 0]) < 0.3 < 1.0 < np.hypot(pose[0, n], pose[1, n])
 
 
+def test_turn_noise_puts_a_loops_excess_length_into_its_turns() -> None:
+    """Ten units east, a left turn, ten units north, with the odometry reading the turn as a 1-unit chord
+    (a scanline VO's turns read long) where the truth turns on the spot; a closure says where the end is
+    (10, 10). With translation noise from turning (``xy_per_sqrt_rad``) the solve takes the excess out of
+    the turn and keeps the straights near 10; without it, it spreads the excess over the links by length."""
+    links = [(10.0, 0.0, 0.0, 0.0), (1.0, 0.0, math.pi / 4, math.pi / 2), (10.0, 0.0, 0.0, 0.0)]
+    n = len(links)
+    geom = np.zeros((4, n + 1))
+    pose = np.zeros((4, n + 1))
+    for i, g in enumerate(links):
+        geom[:, i] = g
+        a = pose[3, i] + g[2]
+        pose[:, i + 1] = (pose[0, i] + g[0] * math.cos(a), pose[1, i] + g[0] * math.sin(a), 0.0, pose[3, i] + g[3])
+    geom[:, n] = (math.hypot(10.0, 10.0), 0.0, math.pi / 4, math.pi / 2)  # closure 0 -> 3: the true end
+    lf, lt = np.r_[np.arange(n), 0], np.r_[np.arange(1, n + 1), n]
+    closure = np.r_[np.zeros(n, bool), True]
+    turn = {}
+    for b in (0.0, 1.0):
+        noise = pg.LinkNoise(kernel=0.0, xy_per_sqrt_rad=b, closure_xy=0.01, closure_yaw=0.001)
+        x, _w, _it = pg.optimise(pose, lf, lt, geom, closure, noise, iterations=50, tol=1e-12)
+        d = np.hypot(np.diff(x[0]), np.diff(x[1]))
+        turn[b] = (d[[0, 2]], d[1], math.degrees(x[3, 2]))  # the straights, the turn, the heading after it
+    # Without: the turn keeps its length; the solve shortens the second straight and over-turns.
+    assert turn[0.0][0][1] < 9.85 and turn[0.0][1] > 0.95 and turn[0.0][2] > 93.0
+    # With: the straights keep theirs, the turn gives up nearly half its length, the heading stays square.
+    assert np.all(np.abs(turn[1.0][0] - 10.0) < 0.01) and turn[1.0][1] < 0.6 and abs(turn[1.0][2] - 90.0) < 1.0
+    # The sigmas add in variance: the straight's from its length alone, the turn's also from its angle.
+    sig = pg.link_sigmas(geom[:, :2], np.zeros(2, bool), pg.LinkNoise(xy_per_sqrt_rad=1.0))
+    a = pg.LinkNoise().xy_per_sqrt_unit
+    assert sig[0, 0] == pytest.approx(a * math.sqrt(10.0 + 0.1))
+    assert sig[0, 1] == pytest.approx(math.sqrt(a * a * 1.1 + math.pi / 2))
+
+
 def test_cauchy_kernel_rejects_an_outlier_closure() -> None:
     """A second closure 42 units off: least squares is dragged, the Cauchy kernel keeps the true closure's
     answer and gives the outlier a near-zero weight."""
