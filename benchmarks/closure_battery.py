@@ -126,7 +126,8 @@ def report(out: Path, tags: list[str]) -> None:
         prec = "--" if not m["closures"] else f"{m['closure_precision']:.3f}"
         rec = "--" if m["revisit_recall"] is None else f"{m['revisit_recall']:.2f}"
         print(f"| {tag} | {vo['frames']} / {vo['path_length_m']:.0f} m | {vo['rmse_m']:.2f} ({vo['rmse_pct']:.2f}) "
-              f"| {m['rmse_m']:.2f} ({m['rmse_pct']:.2f}) | {x:.2f} | {ox} | {m['closures']} ({m['false_closures']}) | {prec} "
+              f"| {m['rmse_m']:.2f} ({m['rmse_pct']:.2f}) | {x:.2f} | {ox} | {m['closures']} ({m['false_closures']}) "
+              f"| {prec} "
               f"| {rec} | {novt[0]:+.2f} / {novt[1]:+.2f} |")
     print()
     for route, xs in spread.items():

@@ -453,27 +453,31 @@ def chain_links(xyz: np.ndarray, yaw: np.ndarray) -> np.ndarray:
 
 
 def oracle_closures(frames: np.ndarray, gt_xyz: np.ndarray, gt_fwd: np.ndarray, *, gap: int = CLOSURE_GAP_FRAMES,
-                    dist: float = ORACLE_DIST_M, yaw_deg: float = ORACLE_YAW_DEG, chunk: int = 1024
+                    dist: float = ORACLE_DIST_M, yaw_deg: float = ORACLE_YAW_DEG, chunk: int = 256
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Definition 8's closures over poses in frame order: (later, earlier) index pairs, one per pose that has
-    an earlier pose more than ``gap`` frames before it within ``dist`` metres and ``yaw_deg`` (the nearest).
-    Blocks of ``chunk`` rows keep the pairwise test's memory bounded."""
+    """Definition 8's closures over poses in frame order (``frames`` ascending): (later, earlier) index
+    pairs, one per pose that has a pose more than ``gap`` frames before it within ``dist`` metres and
+    ``yaw_deg`` (the nearest such). Blocks of ``chunk`` rows against the poses before them keep the
+    pairwise test's memory bounded (20,000 poses: tens of MB)."""
     frames = np.asarray(frames, dtype=np.int64)
     gt_xyz, gt_fwd = np.asarray(gt_xyz, dtype=np.float64), np.asarray(gt_fwd, dtype=np.float64)
     cos_min = math.cos(math.radians(yaw_deg))
-    later, earlier = [], []
+    sq = np.einsum("ij,ij->i", gt_xyz, gt_xyz)
+    later, earlier = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
     for a in range(0, len(frames), chunk):
         rows = np.arange(a, min(a + chunk, len(frames)))
-        d = np.linalg.norm(gt_xyz[rows, None, :] - gt_xyz[None, :, :], axis=2)
-        ok = (d <= dist) & (gt_fwd[rows] @ gt_fwd.T >= cos_min) & (frames[None, :] < frames[rows, None] - gap)
-        d[~ok] = np.inf
-        best = np.argmin(d, axis=1)
-        hit = np.isfinite(d[np.arange(len(rows)), best])
+        stop = int(np.searchsorted(frames, frames[rows[-1]] - gap, side="left"))  # only poses before these
+        if stop == 0:
+            continue
+        d2 = sq[rows, None] + sq[None, :stop] - 2.0 * (gt_xyz[rows] @ gt_xyz[:stop].T)
+        ok = (d2 <= dist * dist) & (gt_fwd[rows] @ gt_fwd[:stop].T >= cos_min)
+        ok &= frames[None, :stop] < frames[rows, None] - gap
+        d2[~ok] = np.inf
+        best = np.argmin(d2, axis=1)
+        hit = np.isfinite(d2[np.arange(len(rows)), best])
         later.append(rows[hit])
-        earlier.append(best[hit])
-    if not later:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    return np.concatenate(later).astype(np.int64), np.concatenate(earlier).astype(np.int64)
+        earlier.append(best[hit].astype(np.int64))
+    return np.concatenate(later), np.concatenate(earlier)
 
 
 def aligned_rmse(est_xyz: np.ndarray, ref_xyz: np.ndarray, align: str = "sim3") -> float:

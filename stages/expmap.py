@@ -295,7 +295,8 @@ class ExpmapParams:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
         for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "height_gate", "height_rate", "seq_xy",
                      "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg",
-                     "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy", "odo_climb_yaw", "closure_xy", "closure_yaw",
+                     "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy", "odo_climb_yaw", "closure_xy",
+                     "closure_yaw",
                      "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
@@ -409,7 +410,8 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
-    VERSION: ClassVar[int] = 3  # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy (a replay of an older map notes it)
+    # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy (a replay of an older map notes the change)
+    VERSION: ClassVar[int] = 3
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),

@@ -146,7 +146,8 @@ def _closures(rec: Any, gt: Any, gap: int) -> Any | None:
 
 
 def _oracle(rec: Any, gt: Any, vo: Any, expmap: Any, gap: int, align: str) -> Oracle | None:
-    """Definition 8 of ``pipeline.evaluate`` for one run (None without a graph, a VO or enough poses)."""
+    """Definition 8 of ``pipeline.evaluate`` for one run (None without a VO or 3 frames it shares with the map
+    and the ground truth)."""
     import numpy as np
 
     from pipeline import config
