@@ -136,6 +136,15 @@ class ExpmapParams:
     with this the map stays on the earlier visit's nodes there instead of leaving them (corridor ring,
     README)."""
 
+    alternate_ratio: float = 0.3
+    """``near_alternates`` uses an alternate template only if its score is within this share of the best
+    template's (``score <= best * (1 + alternate_ratio)``, dimensionless: a ratio, so it holds whatever the
+    images' contrast). On corridor-ring seed 6 the alternates of any score, re-entered where the map stood
+    after it had slipped 1-2 m along a straight whose views repeat every 4 m, made 3 false closures
+    (2.0-2.4 m); the poor alternates among them (scores 25-35 % above the best) were the ones 1-2 m off.
+    0.2-0.4 all took none, 1.0 (in score units, about 0.35) two again; 0.3 against all: revisit recall
+    0.54-0.64 against 0.42-0.64 over seeds 1-8, none false (README, "Loop closure on several routes")."""
+
     cells_far: bool = False
     """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
     default: the cells integrate the same odometry as the map, so a far match is the torus aliasing or the
@@ -293,11 +302,10 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "height_gate", "height_rate", "seq_xy",
-                     "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy", "corr_rate", "corr_yaw_deg",
-                     "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy", "odo_climb_yaw", "closure_xy",
-                     "closure_yaw",
-                     "kernel"):
+        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "alternate_ratio", "height_gate", "height_rate",
+                     "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy", "corr_rate",
+                     "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy", "odo_climb_yaw",
+                     "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -410,7 +418,8 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
-    # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy (a replay of an older map notes the change)
+    # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio (a replay of an older map
+    # notes the change)
     VERSION: ClassVar[int] = 3
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
@@ -565,7 +574,14 @@ class ExpmapStage:
                              f"templates count from 1")
         template = g.template[: g.num_nodes]
         if ctx.near_alternates and vt.alternate_ids:
-            cand = np.flatnonzero(np.isin(template, (vt.template_id, *vt.alternate_ids)))
+            if len(vt.alternate_scores) != len(vt.alternate_ids):
+                raise StageError(f"stage expmap: /vt/match at frame {frame} has {len(vt.alternate_ids)} "
+                                 f"alternate_ids but {len(vt.alternate_scores)} alternate_scores")
+            # A ratio test (Lowe's, on template distances): only the alternates the view fits nearly as
+            # well as its best template; a poorer one is as likely another door's view as this place's.
+            limit = vt.score * (1.0 + ctx.alternate_ratio)
+            alternates = [a for a, sc in zip(vt.alternate_ids, vt.alternate_scores) if sc <= limit]
+            cand = np.flatnonzero(np.isin(template, (vt.template_id, *alternates)))
         else:
             cand = np.flatnonzero(template == vt.template_id)
         return cand, np.zeros(len(cand)), template[cand] == vt.template_id

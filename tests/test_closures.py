@@ -273,15 +273,19 @@ def _with_messages(frames: list[FrameInputs], topic: str, by_frame: dict[int, ob
 def test_alternate_templates_hold_the_map_on_the_earlier_visit() -> None:
     """After the loop has closed, the second pass's views are planted to fit best a template of the far
     side of the square (another repetition of the view, as a door down a corridor), with the true place's
-    template only an alternate (``alternate_ids``). With ``near_alternates`` the map stays on the first
-    lap's nodes, closing onto the true places only; without it, it leaves them for new nodes."""
+    template only an alternate (``alternate_ids``) that fits nearly as well (score 2.6 against 2.5). With
+    ``near_alternates`` the map stays on the first lap's nodes, closing onto the true places only;
+    without it, or when the alternate fits much worse than the best (3.5: beyond ``alternate_ratio``),
+    it leaves them for new nodes."""
     truth, lap_s, frames = _route({})
     start = _lap_frame(lap_s, 86.0)
-    vts = {}
+    vts, poor = {}, {}
     for f in frames[start:]:
         vt = f.messages["/vt/match"]
         far = 1 + int(((lap_s[f.frame] + 40.0) % 80.0) // 1.0)  # the opposite side: beyond any gate
-        vts[f.frame] = replace(vt, template_id=far, created=False, alternate_ids=(vt.template_id,))
+        vts[f.frame] = replace(vt, template_id=far, created=False, score=2.5, alternate_ids=(vt.template_id,),
+                               alternate_scores=(2.6,))
+        poor[f.frame] = replace(vts[f.frame], alternate_scores=(3.5,))
     lap1_end = _lap_frame(lap_s, 80.0)
 
     def on_lap1(state: object, traj: Trajectory) -> np.ndarray:
@@ -289,14 +293,28 @@ def test_alternate_templates_hold_the_map_on_the_earlier_visit() -> None:
 
     clean = on_lap1(*_run(frames))
     assert clean.sum() >= 10  # the unplanted map holds the first lap's nodes here (up to the next corner)
-    for near_alternates in (True, False):
-        state, traj = _run(_with_messages(frames, "/vt/match", vts), near_alternates=near_alternates)
+    for planted, near_alternates in ((vts, True), (vts, False), (poor, True)):
+        state, traj = _run(_with_messages(frames, "/vt/match", planted), near_alternates=near_alternates)
         held = on_lap1(state, traj)[clean]
         assert all(d < 2.0 for *_x, d in _long_links(state, truth))
-        if near_alternates:
+        if near_alternates and planted is vts:
             assert held.all()
         else:
             assert held.mean() < 0.2, held
+    # A poor alternate counts again once the ratio admits it.
+    state, traj = _run(_with_messages(frames, "/vt/match", poor), alternate_ratio=0.5)
+    assert on_lap1(state, traj)[clean].all()
+
+
+def test_alternates_without_their_scores_are_refused() -> None:
+    from pipeline.stage import StageError
+
+    _truth, lap_s, frames = _route({})
+    k = _lap_frame(lap_s, 30.0)
+    vt = frames[k].messages["/vt/match"]
+    bad = _with_messages(frames, "/vt/match", {k: replace(vt, alternate_ids=(1, 2), alternate_scores=(0.0,))})
+    with pytest.raises(StageError, match=rf"/vt/match at frame {frames[k].frame} has 2 alternate_ids but 1"):
+        _run(bad)
 
 
 def test_alternates_from_the_stretch_just_behind_change_nothing() -> None:
@@ -308,7 +326,7 @@ def test_alternates_from_the_stretch_just_behind_change_nothing() -> None:
     for f in frames[: _lap_frame(lap_s, 80.0)]:
         vt = f.messages["/vt/match"]
         if vt.template_id > 1:
-            vts[f.frame] = replace(vt, alternate_ids=(vt.template_id - 1,))
+            vts[f.frame] = replace(vt, alternate_ids=(vt.template_id - 1,), alternate_scores=(vt.score,))
     plain_state, plain = _run(frames)
     alt_state, alt = _run(_with_messages(frames, "/vt/match", vts))
     assert alt.node_id == plain.node_id  # type: ignore[attr-defined]
