@@ -139,11 +139,13 @@ class ExpmapParams:
     alternate_ratio: float = 0.3
     """``near_alternates`` uses an alternate template only if its score is within this share of the best
     template's (``score <= best * (1 + alternate_ratio)``, dimensionless: a ratio, so it holds whatever the
-    images' contrast). On corridor-ring seed 6 the alternates of any score, re-entered where the map stood
+    images' contrast). On corridor-ring seed 6 alternates of any score, re-entered where the map stood
     after it had slipped 1-2 m along a straight whose views repeat every 4 m, made 3 false closures
-    (2.0-2.4 m); the poor alternates among them (scores 25-35 % above the best) were the ones 1-2 m off.
-    0.2-0.4 all took none, 1.0 (in score units, about 0.35) two again; 0.3 against all: revisit recall
-    0.54-0.64 against 0.42-0.64 over seeds 1-8, none false (README, "Loop closure on several routes")."""
+    (2.0-2.4 m). The alternates re-entered 1-2 m from the true place scored 1.28 times the best at the
+    median, those within 1 m 1.18. With the poorest left out the map holds the first lap's nodes more
+    often: 0.2-0.4 all took no false closure there (recall 0.42 -> 0.51-0.55), 1.0 in score units (a
+    ratio of about 1.35) two again. 0.3: revisit recall 0.54-0.64 against 0.42-0.64 over seeds 1-8, none
+    false (README, "Loop closure on several routes")."""
 
     cells_far: bool = False
     """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
