@@ -563,7 +563,8 @@ class ExpmapStage:
                     vt: VtMatch | None, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nodes the place recognition proposes, their eq. 14 scores, and which of them are its own choice
         rather than an alternate's (only those may close a loop from afar): the current template's nodes
-        (with ``near_alternates``, also the alternate templates' nodes), or (without templates) the nodes
+        (with ``near_alternates``, also the nodes of the alternate templates within ``alternate_ratio`` of
+        its score), or (without templates) the nodes
         whose cells score below ``threshold``, all its own (``cells_far`` decides whether they may close
         from afar)."""
         g = state.graph

@@ -402,7 +402,7 @@ def _print_oracles(rows: list[Row]) -> None:
             continue
         o = r.oracle
         if o is None:
-            click.echo(f"oracle {r.run}: needs the run's VO, its map graph and ground truth by frame")
+            click.echo(f"oracle {r.run}: needs the run's VO and ground truth paired by frame")
             continue
         ratio = o.rmse_m / o.vo_rmse_m if o.vo_rmse_m > 0 else math.nan
         click.echo(f"oracle {r.run}: the VO with {o.closures} ground-truth closures over {o.nodes} frames: "

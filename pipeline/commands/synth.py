@@ -26,8 +26,7 @@ _ROUTES = ("carpark", "corridor", "figure8", "carpark-twin", "corridor-twice", "
 @click.option("--cruise", type=float, default=None,
               help="Speed on the straights, metres per frame [default: the route's own: carpark routes 0.4, "
                    "corridor and corridor-twice 0.14, corridor-ring 0.18, figure8 0.35]. The route is the same; "
-                   "its ramps fall on "
-                   "other frames, so pass the printed vo.key_points to `pipeline run`.")
+                   "its ramps fall on other frames, so pass the printed vo.key_points to `pipeline run`.")
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
               help="Folder to write (frames, times.txt, groundtruth_tum.txt, groundtruth_kitti.txt, meta.json).")
 @click.option("--force", is_flag=True, help="Replace a non-empty existing folder.")
