@@ -4,6 +4,7 @@ backends, with and without templates, scored against ground truth; prints the RE
 Usage:
     python benchmarks/closure_battery.py [-o DIR] [--routes R,R] [--seeds 1,2,3,5] [--jobs 2]
                                          [--cruise M] [--replay] [--set expmap.NAME=VALUE ...]
+                                         [--vo-set vo.NAME=VALUE ...]
 
 Per route and seed, in DIR (default /tmp/closure-battery): ``pipeline synth``, ``ingest``, ``run --stages
 vo`` (the route's preset), then four maps from that VO, ``vt,hdcn,gcn,expmap`` and ``hdcn,gcn,expmap``
@@ -12,6 +13,9 @@ DIR are kept (delete DIR to start over). ``--set`` maps go to ``*-set.mcap`` bes
 (which stay as they are); ``--replay`` reruns only ``expmap`` on the four default maps into
 ``*-replay.mcap`` (layered on them; the other stages do not depend on its parameters, so the result is
 what a whole run gives): the fast path when tuning ``--set expmap.*`` over every route at once.
+``--vo-set`` passes parameters to every VO run instead: a VO variant, in a DIR of its own (DIR remembers
+them and refuses a second set). The ingested images are reused too, so deleting a route's ``*-vo.mcap``
+reruns its VO (and then its maps, once those are deleted) without rendering it again.
 ``--cruise M`` renders every route at M metres per frame on its straights (``pipeline synth --cruise``;
 tags gain ``-cM``) and runs the VO with the ramp frames that rendering's ``meta.json`` gives. A route
 and seed takes 1-3 minutes of one core for the whole chain, about 10 s replayed.
@@ -55,28 +59,32 @@ def _backends(name: str) -> list[str]:
     return ["--set", f"hdcn.backend={name}", "--set", f"gcn.backend={name}"]
 
 
-def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str], cruise: float | None = None) -> str:
+def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str], cruise: float | None = None,
+               vo_extra: tuple[str, ...] = ()) -> str:
     """Run (or replay) one route and seed into ``out`` (at the route's own speed, or ``cruise`` metres per
-    frame); returns its tag."""
+    frame, the VO with ``vo_extra`` as further arguments); returns its tag."""
     tag = f"{route}-s{seed}" + ("" if cruise is None else f"-c{cruise:g}")
     log = out / f"{tag}.log"
     preset = ["--preset", f"synth-{route}"]
     vo = out / f"{tag}-vo.mcap"
     if not vo.exists():
-        frames = out / tag
-        if frames.exists():
+        images = out / f"{tag}.mcap"
+        ramps_file = out / f"{tag}.ramps.json"  # the rendering's ramp frames, kept for a rerun of the VO alone
+        if not images.exists() or (cruise is not None and not ramps_file.exists()):
+            frames = out / tag
+            if frames.exists():
+                shutil.rmtree(frames)
+            speed = [] if cruise is None else ["--cruise", repr(cruise)]
+            _call(["synth", "--route", route, "--seed", str(seed), *speed, "-o", str(frames)], log)
+            ramps_file.write_text(json.dumps(json.loads((frames / "meta.json").read_text())["vo"]["key_points"]))
+            _call(["ingest", str(frames), "--times", str(frames / "times.txt"), "--gt", str(frames / "groundtruth_tum.txt"),
+                   "--gt-format", "tum", "-o", str(images), "--force"], log)
             shutil.rmtree(frames)
-        speed = [] if cruise is None else ["--cruise", repr(cruise)]
-        _call(["synth", "--route", route, "--seed", str(seed), *speed, "-o", str(frames)], log)
         ramps = []
         if cruise is not None:  # the preset's ramp frames are those of the route's own speed
-            key_points = json.loads((frames / "meta.json").read_text())["vo"]["key_points"]
+            key_points = json.loads(ramps_file.read_text())
             ramps = ["--set", f"vo.key_points=[{','.join(str(k) for k in key_points)}]"]
-        images = out / f"{tag}.mcap"
-        _call(["ingest", str(frames), "--times", str(frames / "times.txt"), "--gt", str(frames / "groundtruth_tum.txt"),
-               "--gt-format", "tum", "-o", str(images), "--force"], log)
-        _call(["run", str(images), *preset, "--stages", "vo", *ramps, "-o", str(vo)], log)
-        shutil.rmtree(frames)
+        _call(["run", str(images), *preset, "--stages", "vo", *ramps, *vo_extra, "-o", str(vo)], log)
     for kind, (stages, backend) in KINDS.items():
         # The defaults' maps are kept as {tag}-{kind}.mcap; runs with --set go beside them, so a later run
         # without --set never reuses a map made with other parameters.
@@ -147,13 +155,22 @@ def main() -> None:
                     help="render every route at this speed on its straights, metres per frame")
     ap.add_argument("--replay", action="store_true", help="rerun only expmap on the recorded maps")
     ap.add_argument("--set", action="append", default=[], metavar="STAGE.NAME=VALUE", help="passed to every map run")
+    ap.add_argument("--vo-set", action="append", default=[], metavar="vo.NAME=VALUE",
+                    help="passed to every VO run (DIR remembers them: a DIR's VO recordings are reused)")
     a = ap.parse_args()
     out = a.output.resolve()
     out.mkdir(parents=True, exist_ok=True)
     extra = [x for s in a.set for x in ("--set", s)]
+    vo_extra = tuple(x for s in a.vo_set for x in ("--set", s))
+    # The VO recordings in DIR are reused, so DIR must not mix VOs made with different parameters.
+    marker = out / "vo-set.json"
+    made = json.loads(marker.read_text()) if marker.exists() else ([] if any(out.glob("*-vo.mcap")) else None)
+    if made is not None and made != a.vo_set:
+        sys.exit(f"{out} holds VO recordings made with --vo-set {made or 'none'}; use another -o")
+    marker.write_text(json.dumps(a.vo_set))
     pairs = [(r, int(s)) for r in a.routes.split(",") for s in a.seeds.split(",")]
     with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
-        futures = [pool.submit(route_seed, out, r, s, a.replay, extra, a.cruise) for r, s in pairs]
+        futures = [pool.submit(route_seed, out, r, s, a.replay, extra, a.cruise, vo_extra) for r, s in pairs]
         tags = []
         for (r, s), f in zip(pairs, futures):
             tags.append(f.result())

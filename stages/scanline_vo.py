@@ -74,6 +74,16 @@ def _check_range(name: str, value: object) -> tuple[int, int]:
     return int(start), int(stop)
 
 
+def crop_range(name: str, value: tuple[int, int] | None, extent: int, what: str) -> tuple[int, int]:
+    """The crop ``value`` (None: the whole ``extent``) checked against an image ``extent`` pixels in
+    ``what`` ("height" or "width")."""
+    if value is None:
+        return 0, extent
+    if value[1] > extent:
+        raise ValueError(f"{name}={value} exceeds the image {what} {extent}")
+    return value
+
+
 def _check_size(name: str, value: object) -> tuple[int, int]:
     if not isinstance(value, (tuple, list)) or len(value) != 2:
         raise ValueError(f"{name} must be a (rows, cols) pair, got {value!r}")
@@ -91,21 +101,24 @@ class ScanlineVoParams:
     notes they are defined but never used, translation comes from the yaw match score.
     """
 
-    yaw_rows: tuple[int, int] = (0, 270)
+    yaw_rows: tuple[int, int] | None = None
     """Rows of the input image used for the yaw/translation sub-image, 0-based half-open
-    ``(start, stop)``, pixels (MATLAB ``ODO_IMG_YAW_ROT_Y_RANGE = 1:270``)."""
+    ``(start, stop)``, pixels; None: every row. NeuroSLAM's ``ODO_IMG_YAW_ROT_Y_RANGE = 1:270`` is
+    every row of its 480x270 frames, and None keeps that meaning for frames of any other size
+    (a fixed (0, 270) would silently read only the top-left corner of a larger frame)."""
 
-    yaw_cols: tuple[int, int] = (0, 480)
+    yaw_cols: tuple[int, int] | None = None
     """Columns of the input image used for the yaw/translation sub-image, 0-based half-open,
-    pixels (MATLAB ``ODO_IMG_YAW_ROT_X_RANGE = 1:480``)."""
+    pixels; None: every column (MATLAB ``ODO_IMG_YAW_ROT_X_RANGE = 1:480`` on 480-wide frames).
+    ``fov_deg`` is the field of view of these columns."""
 
-    height_rows: tuple[int, int] = (0, 270)
-    """Rows of the input image used for the height sub-image, 0-based half-open, pixels
-    (MATLAB ``ODO_IMG_HEIGHT_V_Y_RANGE = 1:270``)."""
+    height_rows: tuple[int, int] | None = None
+    """Rows of the input image used for the height sub-image, 0-based half-open, pixels; None:
+    every row (MATLAB ``ODO_IMG_HEIGHT_V_Y_RANGE = 1:270`` on 270-row frames)."""
 
-    height_cols: tuple[int, int] = (0, 480)
-    """Columns of the input image used for the height sub-image, 0-based half-open, pixels
-    (MATLAB ``ODO_IMG_HEIGHT_V_X_RANGE = 1:480``)."""
+    height_cols: tuple[int, int] | None = None
+    """Columns of the input image used for the height sub-image, 0-based half-open, pixels; None:
+    every column (MATLAB ``ODO_IMG_HEIGHT_V_X_RANGE = 1:480`` on 480-wide frames)."""
 
     yaw_resize: tuple[int, int] = (130, 240)
     """(rows, cols) the yaw crop is resized to with MATLAB bicubic imresize, pixels
@@ -174,7 +187,8 @@ class ScanlineVoParams:
 
     def __post_init__(self) -> None:
         for name in ("yaw_rows", "yaw_cols", "height_rows", "height_cols"):
-            object.__setattr__(self, name, _check_range(name, getattr(self, name)))
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _check_range(name, getattr(self, name)))
         for name in ("yaw_resize", "height_resize"):
             object.__setattr__(self, name, _check_size(name, getattr(self, name)))
 
@@ -467,6 +481,18 @@ class ScanlineVoKernels:
     for k >= 0, ``0..end-|k|`` for k < 0 (spec (a), Height step 2), so the row profile of the
     trimmed resized image is ``R_r (X @ height_col_sums[k + S])``."""
 
+    yaw_rows: tuple[int, int]
+    """``params.yaw_rows`` for this image size (None resolved to every row)."""
+
+    yaw_cols: tuple[int, int]
+    """``params.yaw_cols`` for this image size."""
+
+    height_rows: tuple[int, int]
+    """``params.height_rows`` for this image size."""
+
+    height_cols: tuple[int, int]
+    """``params.height_cols`` for this image size."""
+
     same_crop: bool
     """True when the yaw and height crops are the same region, so the float conversion is shared."""
 
@@ -541,17 +567,10 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
     if len(image_shape) != 2:
         raise ValueError(f"image_shape must be (rows, cols), got {image_shape!r}")
     rows, cols = (int(v) for v in image_shape)
-    for name in ("yaw_rows", "height_rows"):
-        if getattr(params, name)[1] > rows:
-            raise ValueError(f"{name}={getattr(params, name)} exceeds the image height {rows}")
-    for name in ("yaw_cols", "height_cols"):
-        if getattr(params, name)[1] > cols:
-            raise ValueError(f"{name}={getattr(params, name)} exceeds the image width {cols}")
-
-    yr0, yr1 = params.yaw_rows
-    yc0, yc1 = params.yaw_cols
-    hr0, hr1 = params.height_rows
-    hc0, hc1 = params.height_cols
+    yr0, yr1 = yaw_rows = crop_range("yaw_rows", params.yaw_rows, rows, "height")
+    yc0, yc1 = yaw_cols = crop_range("yaw_cols", params.yaw_cols, cols, "width")
+    hr0, hr1 = height_rows = crop_range("height_rows", params.height_rows, rows, "height")
+    hc0, hc1 = height_cols = crop_range("height_cols", params.height_cols, cols, "width")
     yaw_r = resize_matrix(yr1 - yr0, params.yaw_resize[0])
     yaw_c = resize_matrix(yc1 - yc0, params.yaw_resize[1])
     h_r = resize_matrix(hr1 - hr0, params.height_resize[0])
@@ -576,7 +595,11 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
         height_row_index=h_idx,
         height_row_weights=h_w,
         height_col_sums=_frozen(col_sums),
-        same_crop=(params.yaw_rows, params.yaw_cols) == (params.height_rows, params.height_cols),
+        yaw_rows=yaw_rows,
+        yaw_cols=yaw_cols,
+        height_rows=height_rows,
+        height_cols=height_cols,
+        same_crop=(yaw_rows, yaw_cols) == (height_rows, height_cols),
         yaw_plan=_compare_plan(params.yaw_resize[1], params.shift_match_hori, params.precision),
         height_plan=_compare_plan(params.height_resize[0], params.shift_match_vert, params.precision),
     )
@@ -668,7 +691,8 @@ def step(
     # ---- yaw and translation: column profile of the resized yaw image ----
     # One float64 copy of the crop feeds both matrix-vector products (BLAS needs float64 input,
     # and letting numpy upcast the uint8 array inside each product would convert it twice).
-    yaw_x = _pixels(image[p.yaw_rows[0] : p.yaw_rows[1], p.yaw_cols[0] : p.yaw_cols[1]], p.precision)
+    (yr0, yr1), (yc0, yc1) = kernels.yaw_rows, kernels.yaw_cols
+    yaw_x = _pixels(image[yr0:yr1, yc0:yc1], p.precision)
     col = column_profile(kernels, yaw_x)
     col = _normalise(col, p.precision)
     yaw_offset, yaw_score = _select(kernels.yaw_plan, col, state.prev_col_profile, p.tie_break)
@@ -690,7 +714,7 @@ def step(
     if kernels.same_crop:
         height_x = yaw_x
     else:
-        rows, cols = p.height_rows, p.height_cols
+        rows, cols = kernels.height_rows, kernels.height_cols
         height_x = _pixels(image[rows[0] : rows[1], cols[0] : cols[1]], p.precision)
     row = row_profile(kernels, height_x, yaw_offset)
     row = _normalise(row, p.precision)

@@ -99,13 +99,14 @@ class VisualTemplateParams:
     """Parameters of the visual templates. Defaults are NeuroSLAM's QUT-carpark values (spec (b)),
     with MATLAB's arithmetic; ``patch_std="population", precision="float32"`` is the Python port."""
 
-    crop_rows: tuple[int, int] = (0, 270)
-    """Rows of the input image used for the templates, 0-based half-open ``(start, stop)``, pixels
-    (MATLAB ``VT_IMG_CROP_Y_RANGE = 1:270``)."""
+    crop_rows: tuple[int, int] | None = None
+    """Rows of the input image used for the templates, 0-based half-open ``(start, stop)``, pixels;
+    None: every row (MATLAB ``VT_IMG_CROP_Y_RANGE = 1:270``, every row of NeuroSLAM's 480x270
+    frames, whatever the frames' size)."""
 
-    crop_cols: tuple[int, int] = (0, 480)
-    """Columns of the input image used for the templates, 0-based half-open, pixels
-    (MATLAB ``VT_IMG_CROP_X_RANGE = 1:480``)."""
+    crop_cols: tuple[int, int] | None = None
+    """Columns of the input image used for the templates, 0-based half-open, pixels; None: every
+    column (MATLAB ``VT_IMG_CROP_X_RANGE = 1:480`` on 480-wide frames)."""
 
     resize: tuple[int, int] = (27, 48)
     """(rows, cols) the crop is resized to with MATLAB bicubic imresize, pixels
@@ -180,8 +181,9 @@ class VisualTemplateParams:
     are scored, so an alternate outside the screen is not reported."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "crop_rows", svo._check_range("crop_rows", self.crop_rows))
-        object.__setattr__(self, "crop_cols", svo._check_range("crop_cols", self.crop_cols))
+        for name in ("crop_rows", "crop_cols"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, svo._check_range(name, getattr(self, name)))
         for name in ("resize", "patch_size"):
             object.__setattr__(self, name, svo._check_size(name, getattr(self, name)))
         if self.patch_size[0] % 2 == 0 or self.patch_size[1] % 2 == 0:
@@ -234,6 +236,12 @@ class VtKernels:
 
     image_shape: tuple[int, int]
     """(rows, cols) of the input images, pixels."""
+
+    crop_rows: tuple[int, int]
+    """``params.crop_rows`` for this image size (None resolved to every row)."""
+
+    crop_cols: tuple[int, int]
+    """``params.crop_cols`` for this image size."""
 
     row_resize: np.ndarray
     """MATLAB imresize matrix of the crop's rows, shape (resize[0], crop rows)."""
@@ -397,16 +405,14 @@ def build_kernels(params: VisualTemplateParams, image_shape: tuple[int, int]) ->
     if len(image_shape) != 2:
         raise ValueError(f"image_shape must be (rows, cols), got {image_shape!r}")
     rows, cols = (int(v) for v in image_shape)
-    if params.crop_rows[1] > rows:
-        raise ValueError(f"crop_rows={params.crop_rows} exceeds the image height {rows}")
-    if params.crop_cols[1] > cols:
-        raise ValueError(f"crop_cols={params.crop_cols} exceeds the image width {cols}")
-    r0, r1 = params.crop_rows
-    c0, c1 = params.crop_cols
+    r0, r1 = crop_rows = svo.crop_range("crop_rows", params.crop_rows, rows, "height")
+    c0, c1 = crop_cols = svo.crop_range("crop_cols", params.crop_cols, cols, "width")
     sy, sx = _shift_table(params.shift_y, params.shift_x)
     return VtKernels(
         params=params,
         image_shape=(rows, cols),
+        crop_rows=crop_rows,
+        crop_cols=crop_cols,
         row_resize=_frozen(resize_matrix(r1 - r0, params.resize[0])),
         col_resize=_frozen(resize_matrix(c1 - c0, params.resize[1])),
         shift_y=_frozen(sy),
@@ -454,7 +460,7 @@ def preprocess(kernels: VtKernels, image: np.ndarray) -> np.ndarray:
         image = np.asarray(image)
     if image.ndim != 2 or image.shape != kernels.image_shape:
         raise ValueError(f"image must be 2-D of shape {kernels.image_shape}, got {image.shape}")
-    crop = image[p.crop_rows[0] : p.crop_rows[1], p.crop_cols[0] : p.crop_cols[1]]
+    crop = image[kernels.crop_rows[0] : kernels.crop_rows[1], kernels.crop_cols[0] : kernels.crop_cols[1]]
     if crop.dtype == np.uint8:
         # _pixels gives the port's float32(v/255) levels exactly, and the unscaled levels for float64
         # (the VO's mean normalisation cancels 1/255); MATLAB's im2double is v/255.

@@ -6,6 +6,7 @@ import csv
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -272,12 +273,13 @@ def test_compare_segments_validates() -> None:
 
 
 def _full_profiles(
-    img8: np.ndarray, params: ScanlineVoParams, yaw_offset: int
+    img8: np.ndarray, kernels: ScanlineVoKernels, yaw_offset: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Profiles computed the slow way: full resized images, then sums (spec (a))."""
+    params = kernels.params
     x = img8.astype(np.float64) / 255.0
-    yr, yc = params.yaw_rows, params.yaw_cols
-    hr, hc = params.height_rows, params.height_cols
+    yr, yc = kernels.yaw_rows, kernels.yaw_cols
+    hr, hc = kernels.height_rows, kernels.height_cols
     yaw_img = imresize(x[yr[0] : yr[1], yc[0] : yc[1]], params.yaw_resize)
     col = yaw_img.sum(axis=0)
     h_img = imresize(x[hr[0] : hr[1], hc[0] : hc[1]], params.height_resize)
@@ -306,15 +308,13 @@ def test_fast_profiles_equal_full_resize(params: ScanlineVoParams) -> None:
     rng = np.random.default_rng(11)
     img = rng.integers(0, 256, size=(270, 480), dtype=np.uint8)
     kernels = build_kernels(params, img.shape)
-    yaw_x = img[params.yaw_rows[0] : params.yaw_rows[1], params.yaw_cols[0] : params.yaw_cols[1]].astype(
-        np.float64
-    )
-    h_x = img[
-        params.height_rows[0] : params.height_rows[1], params.height_cols[0] : params.height_cols[1]
-    ].astype(np.float64)
+    (yr0, yr1), (yc0, yc1) = kernels.yaw_rows, kernels.yaw_cols
+    (hr0, hr1), (hc0, hc1) = kernels.height_rows, kernels.height_cols
+    yaw_x = img[yr0:yr1, yc0:yc1].astype(np.float64)
+    h_x = img[hr0:hr1, hc0:hc1].astype(np.float64)
     s = params.shift_match_hori
     for k in (-s, -7, -1, 0, 1, 5, s):
-        col_full, row_full = _full_profiles(img, params, k)
+        col_full, row_full = _full_profiles(img, kernels, k)
         col = column_profile(kernels, yaw_x) / 255.0
         row = row_profile(kernels, h_x, k) / 255.0
         np.testing.assert_allclose(col / col.mean(), col_full, rtol=0, atol=1e-12)
@@ -329,7 +329,7 @@ def test_step_profiles_equal_full_resize() -> None:
     for i in range(3):
         img = rng.integers(0, 256, size=(270, 480), dtype=np.uint8)
         state, res = step(kernels, state, img, i)
-        col_full, row_full = _full_profiles(img, params, res.yaw_offset)
+        col_full, row_full = _full_profiles(img, kernels, res.yaw_offset)
         np.testing.assert_allclose(state.prev_col_profile, col_full, rtol=0, atol=1e-12)
         np.testing.assert_allclose(state.prev_row_profile, row_full, rtol=0, atol=1e-12)
         # A float image already in [0, 1] gives the same profiles up to rounding.
@@ -538,11 +538,33 @@ def test_params_validation_names_the_field(kwargs: dict, field: str) -> None:
         ScanlineVoParams(**kwargs)
 
 
-def test_build_kernels_rejects_small_images() -> None:
+def test_build_kernels_rejects_crops_outside_the_image() -> None:
+    nslam = ScanlineVoParams(yaw_rows=(0, 270), yaw_cols=(0, 480), height_rows=(0, 270), height_cols=(0, 480))
     with pytest.raises(ValueError, match="yaw_rows"):
-        build_kernels(ScanlineVoParams(), (200, 480))
+        build_kernels(nslam, (200, 480))
     with pytest.raises(ValueError, match="yaw_cols"):
-        build_kernels(ScanlineVoParams(), (270, 400))
+        build_kernels(nslam, (270, 400))
+
+
+def test_default_crops_are_the_whole_frame_at_any_size() -> None:
+    # NeuroSLAM's 1:270 x 1:480 crops are its whole 480x270 frame: the defaults mean the whole frame, so
+    # NeuroSLAM's frames see the same pixels and a larger frame is not silently cut to its top-left corner.
+    rng = np.random.default_rng(5)
+    frames = [rng.integers(0, 256, size=(270, 480), dtype=np.uint8) for _ in range(3)]
+    nslam = ScanlineVoParams(yaw_rows=(0, 270), yaw_cols=(0, 480), height_rows=(0, 270), height_cols=(0, 480))
+    big = [cv2.resize(f, (640, 360), interpolation=cv2.INTER_LINEAR) for f in frames]
+    whole = ScanlineVoParams(yaw_rows=(0, 360), yaw_cols=(0, 640), height_rows=(0, 360), height_cols=(0, 640))
+    for explicit, images in ((nslam, frames), (whole, big)):
+        got = [build_kernels(ScanlineVoParams(), images[0].shape), build_kernels(explicit, images[0].shape)]
+        states = [init_state(k) for k in got]
+        for i, img in enumerate(images):
+            results = []
+            for j, k in enumerate(got):
+                states[j], r = step(k, states[j], img, i)
+                results.append(r)
+            assert results[0] == results[1]
+            np.testing.assert_array_equal(states[0].prev_col_profile, states[1].prev_col_profile)
+    assert build_kernels(ScanlineVoParams(), (360, 640)).yaw_cols == (0, 640)
 
 
 def test_step_rejects_wrong_images() -> None:

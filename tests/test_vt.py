@@ -161,6 +161,11 @@ def test_preprocess_is_matlab_imresize(kitti_dir: Path) -> None:
     np.testing.assert_array_equal(vtm.preprocess(k32, img), port)
     cropped = vtm.build_kernels(vtm.VisualTemplateParams(crop_rows=(10, 200), crop_cols=(30, 400)), img.shape)
     np.testing.assert_array_equal(vtm.preprocess(cropped, img), imresize(img[10:200, 30:400] / 255.0, (27, 48)))
+    # The default crop is the whole frame at any size, not NeuroSLAM's 270x480 corner of a larger one.
+    big = cv2.resize(img, (640, 360), interpolation=cv2.INTER_LINEAR)
+    whole = vtm.build_kernels(vtm.VisualTemplateParams(), big.shape)
+    assert (whole.crop_rows, whole.crop_cols) == ((0, 360), (0, 640))
+    np.testing.assert_array_equal(vtm.preprocess(whole, big), imresize(big / 255.0, (27, 48)))
 
 
 @pytest.mark.parametrize(("patch_std", "ddof"), [("sample", 1), ("population", 0)])
