@@ -77,8 +77,8 @@ def route_seed(out: Path, route: str, seed: int, replay: bool, extra: list[str],
             speed = [] if cruise is None else ["--cruise", repr(cruise)]
             _call(["synth", "--route", route, "--seed", str(seed), *speed, "-o", str(frames)], log)
             ramps_file.write_text(json.dumps(json.loads((frames / "meta.json").read_text())["vo"]["key_points"]))
-            _call(["ingest", str(frames), "--times", str(frames / "times.txt"), "--gt", str(frames / "groundtruth_tum.txt"),
-                   "--gt-format", "tum", "-o", str(images), "--force"], log)
+            gt = ["--gt", str(frames / "groundtruth_tum.txt"), "--gt-format", "tum"]
+            _call(["ingest", str(frames), "--times", str(frames / "times.txt"), *gt, "-o", str(images), "--force"], log)
             shutil.rmtree(frames)
         ramps = []
         if cruise is not None:  # the preset's ramp frames are those of the route's own speed

@@ -15,8 +15,10 @@ Matching, two modes:
   below the threshold is activated, none gives a new node, more than one is a "hash collision" and nothing
   happens.
 
-Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
-pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once; where the template has none, so is
+Verification (``verify=true``, the default; README, "expmap"). A template's candidates are its nodes whose
+view it fitted about as well as it fits the view now (``fit_ratio``: ``vt`` reuses a template wherever a
+view repeats, and a much better fit singles out the template's own place). A candidate within ``near_xy`` of
+the map's pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once; where the template has none, so is
 an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). A far
 one (only with ``/vt/match``, unless ``cells_far``: cell states alone never close from afar) must be on the
 same deck (``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
@@ -146,6 +148,15 @@ class ExpmapParams:
     often: 0.2-0.4 all took no false closure there (recall 0.42 -> 0.51-0.55), 1.0 in score units (a
     ratio of about 1.35) two again. 0.3: revisit recall 0.54-0.64 against 0.42-0.64 over seeds 1-8, none
     false (README, "Loop closure on several routes")."""
+
+    fit_ratio: float = 0.3
+    """With /vt/match: a template's node is a candidate only if the template fitted that node's view, when
+    the node was made, about as well as it fits the view now (the node's score at most this share above
+    today's, dimensionless; 0: every node of the template). ``vt`` reuses a template wherever a view fits
+    it, so along a corridor with a door every 4 m one template holds nodes one door apart; on the plain
+    corridor's revisit the template's own place scores 1.4-1.8 and the doors it was reused at 2.4-3.0, and
+    without this all of them were candidates, the place ambiguous and the loop never closed (README,
+    "Loop closure on several routes")."""
 
     cells_far: bool = False
     """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
@@ -304,10 +315,10 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "alternate_ratio", "height_gate", "height_rate",
-                     "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy", "corr_rate",
-                     "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy", "odo_climb_yaw",
-                     "closure_xy", "closure_yaw", "kernel"):
+        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "alternate_ratio", "fit_ratio", "height_gate",
+                     "height_rate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy",
+                     "corr_rate", "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy",
+                     "odo_climb_yaw", "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -394,6 +405,9 @@ class ExpmapState:
     """Degrees turned (summed absolute VO yaw change) since the first frame."""
     node_turn: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """``turn`` when each node was created (entries ``[:graph.num_nodes]``)."""
+    node_fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """How well the view fitted the node's template when the node was created: /vt/match's score then, 0
+    for the node made with its template, and without templates (entries ``[:graph.num_nodes]``)."""
 
     def copy(self) -> ExpmapState:
         return ExpmapState(self.graph.copy(), self.local.copy(), self.current, self.prev_template,
@@ -401,7 +415,8 @@ class ExpmapState:
                            self.rec_node.copy(), self.rec_local.copy(), self.num_frames, self.travelled,
                            self.turned, self.odometer, self.node_odometer.copy(), self.hyps,
                            self.accepted, self.rejected, None if self.weights is None else self.weights.copy(),
-                           self.climb, self.node_climb.copy(), self.turn, self.node_turn.copy())
+                           self.climb, self.node_climb.copy(), self.turn, self.node_turn.copy(),
+                           self.node_fit.copy())
 
     def record(self, frame: int, t_ns: int) -> None:
         if self.num_frames == len(self.rec_frame):
@@ -420,9 +435,9 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
-    # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio (a replay of an older map
-    # notes the change)
-    VERSION: ClassVar[int] = 3
+    # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio; 4: fit_ratio (a replay
+    # of an older map notes the change)
+    VERSION: ClassVar[int] = 4
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),
@@ -511,22 +526,23 @@ class ExpmapStage:
         return np.array([gc.x_cells, gc.y_cells, gc.z_cells, hd.yaw_cells, hd.height_cells]) % ring
 
     @staticmethod
-    def _create(state: ExpmapState, cells: np.ndarray, frame: int, template: int) -> None:
-        """A new node placed by eq. 16 from the active node and linked from it (eq. 15)."""
+    def _create(state: ExpmapState, cells: np.ndarray, frame: int, template: int, fit: float = 0.0) -> None:
+        """A new node placed by eq. 16 from the active node and linked from it (eq. 15); ``fit`` is the
+        template's score on this view (``ExpmapState.node_fit``)."""
         g = state.graph
         geom = eg.link_geometry(state.local)
         new = eg.add_node(g, eg.place(g.pose[:, state.current], geom), cells, frame, template)
         eg.add_link(g, state.current, new, geom)
         state.current = new
         state.local[:] = 0.0
-        ExpmapStage._stamp(state)
+        ExpmapStage._stamp(state, fit)
 
     @staticmethod
-    def _stamp(state: ExpmapState) -> None:
-        """Record the odometers (distance, climb, turn) at the newest node's creation."""
+    def _stamp(state: ExpmapState, fit: float = 0.0) -> None:
+        """Record the odometers (distance, climb, turn) and the template's fit at the newest node's creation."""
         i = state.graph.num_nodes - 1
         for name, value in (("node_odometer", state.odometer), ("node_climb", state.climb),
-                            ("node_turn", state.turn)):
+                            ("node_turn", state.turn), ("node_fit", fit)):
             arr = getattr(state, name)
             if i >= len(arr):
                 arr = eg.grown(arr, max(2 * len(arr), i + 1))
@@ -583,10 +599,19 @@ class ExpmapStage:
             # A ratio test (Lowe's, on template distances): only the alternates the view fits nearly as
             # well as its best template; a poorer one is as likely another door's view as this place's.
             limit = vt.score * (1.0 + ctx.alternate_ratio)
-            alternates = [a for a, sc in zip(vt.alternate_ids, vt.alternate_scores) if sc <= limit]
-            cand = np.flatnonzero(np.isin(template, (vt.template_id, *alternates)))
+            kept = [(a, sc) for a, sc in zip(vt.alternate_ids, vt.alternate_scores) if sc <= limit]
         else:
-            cand = np.flatnonzero(template == vt.template_id)
+            kept = []
+        ids = np.array([vt.template_id, *(a for a, _ in kept)], np.int64)
+        now = np.array([vt.score, *(sc for _, sc in kept)])
+        cand = np.flatnonzero(np.isin(template, ids))
+        if ctx.fit_ratio > 0 and cand.size:
+            # The template's score on this view against its score on each node's view: a node whose view
+            # fitted only as a poorer repetition of the template's place does not match a view that fits
+            # it far better (the template's own place, or another that fits as well).
+            score_of = dict(zip(ids.tolist(), now.tolist()))
+            fits_now = np.array([score_of[t] for t in template[cand].tolist()])
+            cand = cand[state.node_fit[cand] <= fits_now * (1.0 + ctx.fit_ratio)]
         return cand, np.zeros(len(cand)), template[cand] == vt.template_id
 
     def _match_verified(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray, frame: int,
@@ -643,7 +668,7 @@ class ExpmapStage:
         state.prev_template = template
         # No node of this place is near: a new node (while the place stays the same, the next frames find
         # it near and stay on it, so nodes are at most near_xy, or near_xy_cells, apart).
-        self._create(state, cells, frame, template)
+        self._create(state, cells, frame, template, 0.0 if vt is None or vt.created else vt.score)
 
     @staticmethod
     def _echoes(ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, age: np.ndarray,

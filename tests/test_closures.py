@@ -409,6 +409,59 @@ def test_a_repeated_corridor_closes_at_the_corner_that_sets_it_apart() -> None:
     assert narrow.accepted == 0  # type: ignore[attr-defined]
 
 
+def _corridor_once(origin_score: float) -> tuple[np.ndarray, list[FrameInputs]]:
+    """The plain corridor's case: the ring of ``_aliased_ring`` driven once from mid-side and 8 units on
+    past the start, so the only revisit is the start's stretch, entered past a corner the first lap never
+    saw. Along the sides ``vt`` reuses the four templates made in the first 4 units wherever the view
+    repeats (a door every 4 units), fitting them there with score 2.5; at the templates' own place the
+    view fits with 1.0 on the first lap and ``origin_score`` on the revisit. Side 2's VO is 30 % long
+    (6 units of drift: every repetition is within the odometric gate). Returns the truth and the inputs."""
+    from tests.test_expmap import _inputs
+
+    v, turn = 0.4, 15
+    moves: list[tuple[float, float, int]] = []
+    for k, length in enumerate((10.0, 20.0, 20.0, 20.0, 18.0)):
+        moves += [(v, 0.0, k)] * int(round(length / v))
+        if k < 4:
+            moves += [(0.0, math.pi / 2 / turn, -1 - k)] * turn
+    x = y = yaw = s = 0.0
+    truth, frames, seen = [], [], set()
+    for i, (dv, dyaw, where) in enumerate(moves):
+        turn_frame = sum(1 for m in moves[:i] if m[2] == where)
+        yaw += dyaw
+        x += dv * math.cos(yaw)
+        y += dv * math.sin(yaw)
+        s += dv
+        if where >= 0:
+            t = 1 + int((s % 4.0) // 1.0)
+            home = s % 80.0 < 4.0  # the templates' own place: the start's first 4 units
+            score = 2.5 if not home else (1.0 if s < 80.0 else origin_score)
+        else:
+            t, score = 100 + 15 * (-1 - where) + turn_frame, 1.0
+        vt = VtMatch(i, i, template_id=t, created=t not in seen, score=0.0 if t not in seen else score)
+        seen.add(t)
+        truth.append((x, y, yaw))
+        frames.append(_inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0),
+                              trans_v=dv * (1.3 if where == 1 else 1.0), yaw_rot=dyaw, vt=vt))
+    return np.array(truth), frames
+
+
+def test_a_template_reused_at_repetitions_closes_at_its_own_place() -> None:
+    """``vt`` reused the start's templates at every door, so each template's nodes are one door apart; on
+    the revisit the view fits the template far better at its own place (1.5) than the doors did (2.5),
+    which singles that place out (``fit_ratio``): the loop closes there, onto the true place. Where the
+    revisit fits no better than the doors (2.4), or with every node of a template a candidate
+    (``fit_ratio=0``, as before), every door is a rival and no closure is taken."""
+    truth, frames = _corridor_once(1.5)
+    state, _traj = _run(frames)
+    links = _long_links(state, truth)
+    assert state.accepted >= 1 and links  # type: ignore[attr-defined]
+    assert all(d < 2.0 for _a, _b, d in links), links
+    for run in (_run(frames, fit_ratio=0.0)[0], _run(_corridor_once(2.4)[1])[0]):
+        assert run.accepted == 0 and not _long_links(run, truth)  # type: ignore[attr-defined]
+        assert run.rejected > 0  # type: ignore[attr-defined]
+
+
 def test_climbing_links_take_the_yaw_correction() -> None:
     """A square loop whose second side climbs 4 units and fourth side descends them again, the VO's yaw
     biased by 0.1 rad on each climbing side only. Closed at its start, the solve with yaw noise from

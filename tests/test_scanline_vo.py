@@ -12,6 +12,7 @@ import pytest
 
 from stages.imresize import imresize, resize_matrix
 from stages.scanline_vo import (
+    ScanlineVoKernels,
     ScanlineVoParams,
     ScanlineVoResult,
     build_kernels,
