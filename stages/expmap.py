@@ -15,12 +15,12 @@ Matching, two modes:
   below the threshold is activated, none gives a new node, more than one is a "hash collision" and nothing
   happens.
 
-Verification (``verify=true``, the default; README, "expmap"). A template's candidates are its nodes whose
-view it fitted about as well as it fits the view now (``fit_ratio``: ``vt`` reuses a template wherever a
-view repeats, and a much better fit singles out the template's own place). A candidate within ``near_xy`` of
-the map's pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once; where the template has none, so is
+Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
+pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once; where the template has none, so is
 an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). A far
-one (only with ``/vt/match``, unless ``cells_far``: cell states alone never close from afar) must be on the
+one (only with ``/vt/match``, unless ``cells_far``: cell states alone never close from afar) must be a node
+whose view the template fitted about as well as it fits the view now (``fit_ratio``: ``vt`` reuses a
+template wherever a view repeats, and a much better fit singles out the template's own place), on the
 same deck (``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
 within the odometric gate (the drift allowed since the last accepted closure, or since the candidate was made
 if that is shorter). Each visit the view fits is a hypothesis; a closure is taken once one plausible
@@ -150,13 +150,16 @@ class ExpmapParams:
     false (README, "Loop closure on several routes")."""
 
     fit_ratio: float = 0.3
-    """With /vt/match: a template's node is a candidate only if the template fitted that node's view, when
-    the node was made, about as well as it fits the view now (the node's score at most this share above
-    today's, dimensionless; 0: every node of the template). ``vt`` reuses a template wherever a view fits
-    it, so along a corridor with a door every 4 m one template holds nodes one door apart; on the plain
-    corridor's revisit the template's own place scores 1.4-1.8 and the doors it was reused at 2.4-3.0, and
-    without this all of them were candidates, the place ambiguous and the loop never closed (README,
-    "Loop closure on several routes")."""
+    """With /vt/match: a template's node may close a loop from afar only if the template fitted that node's
+    view, when the node was made, about as well as it fits the view now (the node's score at most this
+    share above today's, dimensionless; 0: every node of the template may). ``vt`` reuses a template
+    wherever a view fits it, so along a corridor with a door every 4 m one template holds nodes one door
+    apart; on the plain corridor's revisit the template's own place scores 1.4-1.8 and the doors it was
+    reused at 2.4-3.0, and without this every door was a rival, the place ambiguous and the loop never
+    closed. Near nodes are re-entered whatever their fit: the same place's scores on two visits are now
+    and then 1.5 times apart, and filtering those too moved the map one door off (corridor-twice seed 8,
+    9 false closures at 0.35). Over the corridor routes, seeds 1-8, 0.2-0.45 close every one and none
+    falsely; at 0.5 corridor seed 3 does not close (README, "Loop closure on several routes")."""
 
     cells_far: bool = False
     """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
@@ -576,18 +579,18 @@ class ExpmapStage:
         state.weights = weights
 
     def _candidates(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray,
-                    vt: VtMatch | None, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Nodes the place recognition proposes, their eq. 14 scores, and which of them are its own choice
-        rather than an alternate's (only those may close a loop from afar): the current template's nodes
-        (with ``near_alternates``, also the nodes of the alternate templates within ``alternate_ratio`` of
-        its score), or (without templates) the nodes
-        whose cells score below ``threshold``, all its own (``cells_far`` decides whether they may close
-        from afar)."""
+                    vt: VtMatch | None, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nodes the place recognition proposes, their eq. 14 scores, which of them are its own choice rather
+        than an alternate's, and which fit as well as this view (``fit_ratio``; only the own choices that fit
+        may close a loop from afar): the current template's nodes (with ``near_alternates``, also the nodes
+        of the alternate templates within ``alternate_ratio`` of its score), or (without templates) the
+        nodes whose cells score below ``threshold``, all its own and fitting (``cells_far`` decides whether
+        they may close from afar)."""
         g = state.graph
         if vt is None:
             s = eg.scores(g.cells[:, : g.num_nodes], cells, ctx.mu_gc, ctx.mu_hdc, ctx.cells_per_ring)
             cand = np.flatnonzero(s < ctx.threshold)
-            return cand, s[cand], np.ones(len(cand), bool)
+            return cand, s[cand], np.ones(len(cand), bool), np.ones(len(cand), bool)
         if vt.template_id < 1:
             raise StageError(f"stage expmap: /vt/match at frame {frame} has template_id {vt.template_id}; "
                              f"templates count from 1")
@@ -599,26 +602,25 @@ class ExpmapStage:
             # A ratio test (Lowe's, on template distances): only the alternates the view fits nearly as
             # well as its best template; a poorer one is as likely another door's view as this place's.
             limit = vt.score * (1.0 + ctx.alternate_ratio)
-            kept = [(a, sc) for a, sc in zip(vt.alternate_ids, vt.alternate_scores) if sc <= limit]
+            alternates = [a for a, sc in zip(vt.alternate_ids, vt.alternate_scores) if sc <= limit]
         else:
-            kept = []
-        ids = np.array([vt.template_id, *(a for a, _ in kept)], np.int64)
-        now = np.array([vt.score, *(sc for _, sc in kept)])
-        cand = np.flatnonzero(np.isin(template, ids))
-        if ctx.fit_ratio > 0 and cand.size:
+            alternates = []
+        cand = np.flatnonzero(np.isin(template, (vt.template_id, *alternates)))
+        fitting = np.ones(len(cand), bool)
+        if ctx.fit_ratio > 0:
             # The template's score on this view against its score on each node's view: a node whose view
-            # fitted only as a poorer repetition of the template's place does not match a view that fits
-            # it far better (the template's own place, or another that fits as well).
-            score_of = dict(zip(ids.tolist(), now.tolist()))
-            fits_now = np.array([score_of[t] for t in template[cand].tolist()])
-            cand = cand[state.node_fit[cand] <= fits_now * (1.0 + ctx.fit_ratio)]
-        return cand, np.zeros(len(cand)), template[cand] == vt.template_id
+            # fitted only as a poorer repetition of the template's place is not where a view that fits it
+            # far better is (the template's own place, or one that fits as well). Only for closing from
+            # afar: the same place scores 1.5 times apart on two visits now and then, and a near node the
+            # map already agrees on is re-entered whatever its score (corridor-twice seed 8).
+            fitting = state.node_fit[cand] <= vt.score * (1.0 + ctx.fit_ratio)
+        return cand, np.zeros(len(cand)), template[cand] == vt.template_id, fitting
 
     def _match_verified(self, ctx: ExpmapParams, state: ExpmapState, cells: np.ndarray, frame: int,
                         vt: VtMatch | None) -> None:
         g = state.graph
         template = 0 if vt is None else vt.template_id
-        cand, score, primary = self._candidates(ctx, state, cells, vt, frame)
+        cand, score, primary, fitting = self._candidates(ctx, state, cells, vt, frame)
         now = eg.compose(g.pose[:, state.current: state.current + 1], state.local[:, None])[:, 0]
         delta = g.pose[:, cand] - now[:, None]
         delta[3] = eg.wrap_angle(delta[3])
@@ -639,9 +641,10 @@ class ExpmapStage:
             self._activate(state, int(cand[near][np.argmin(dxy[near])]))
             state.prev_template = template
             return
-        if not primary.all():  # the alternates' nodes only re-enter near
+        closing = primary & fitting  # the alternates' nodes, and the poorer fits, only re-enter near
+        if not closing.all():
             cand, score, delta, dxy, dyaw, level, near, age = (
-                a[..., primary] for a in (cand, score, delta, dxy, dyaw, level, near, age))
+                a[..., closing] for a in (cand, score, delta, dxy, dyaw, level, near, age))
         fresh = vt is None or template != state.prev_template
         old = ~near & (age >= ctx.min_loop)
         climbed = state.climb - state.node_climb[cand]

@@ -409,13 +409,14 @@ def test_a_repeated_corridor_closes_at_the_corner_that_sets_it_apart() -> None:
     assert narrow.accepted == 0  # type: ignore[attr-defined]
 
 
-def _corridor_once(origin_score: float) -> tuple[np.ndarray, list[FrameInputs]]:
+def _corridor_once(origin_score: float, door_score: float = 2.5) -> tuple[np.ndarray, list[FrameInputs]]:
     """The plain corridor's case: the ring of ``_aliased_ring`` driven once from mid-side and 8 units on
     past the start, so the only revisit is the start's stretch, entered past a corner the first lap never
     saw. Along the sides ``vt`` reuses the four templates made in the first 4 units wherever the view
     repeats (a door every 4 units), fitting them there with score 2.5; at the templates' own place the
-    view fits with 1.0 on the first lap and ``origin_score`` on the revisit. Side 2's VO is 30 % long
-    (6 units of drift: every repetition is within the odometric gate). Returns the truth and the inputs."""
+    view fits with 1.0 on the first lap and ``origin_score`` on the revisit, and the doors beyond it fit
+    with ``door_score`` on the revisit. Side 2's VO is 30 % long (6 units of drift: every repetition is
+    within the odometric gate). Returns the truth and the inputs."""
     from tests.test_expmap import _inputs
 
     v, turn = 0.4, 15
@@ -435,7 +436,7 @@ def _corridor_once(origin_score: float) -> tuple[np.ndarray, list[FrameInputs]]:
         if where >= 0:
             t = 1 + int((s % 4.0) // 1.0)
             home = s % 80.0 < 4.0  # the templates' own place: the start's first 4 units
-            score = 2.5 if not home else (1.0 if s < 80.0 else origin_score)
+            score = (2.5 if s < 80.0 else door_score) if not home else (1.0 if s < 80.0 else origin_score)
         else:
             t, score = 100 + 15 * (-1 - where) + turn_frame, 1.0
         vt = VtMatch(i, i, template_id=t, created=t not in seen, score=0.0 if t not in seen else score)
@@ -460,6 +461,22 @@ def test_a_template_reused_at_repetitions_closes_at_its_own_place() -> None:
     for run in (_run(frames, fit_ratio=0.0)[0], _run(_corridor_once(2.4)[1])[0]):
         assert run.accepted == 0 and not _long_links(run, truth)  # type: ignore[attr-defined]
         assert run.rejected > 0  # type: ignore[attr-defined]
+
+
+def test_a_poorer_fit_still_re_enters_the_node_the_map_is_at() -> None:
+    """The fit only decides what may close from afar. Past the closure the revisit's views fit the doors'
+    template better (1.8) than the first lap's did (2.5), as the same place's scores on two visits
+    sometimes differ by half; the map, already on the first lap's nodes, still re-enters them there."""
+    truth, frames = _corridor_once(1.5, door_score=1.8)
+    state, traj = _run(frames)
+    assert state.accepted >= 1  # type: ignore[attr-defined]
+    assert all(d < 2.0 for _a, _b, d in _long_links(state, truth))
+    lap = len(frames) - int(round(8.0 / 0.4))  # the first frame past the start
+    made = state.graph.frame[np.asarray(traj.node_id)][lap:]  # type: ignore[attr-defined]
+    on_first = made < 30  # nodes of the first lap's first 12 units: the place revisited
+    closed = int(np.argmax(on_first))
+    assert on_first.any() and closed < 12
+    assert np.mean(on_first[closed:]) > 0.9
 
 
 def test_climbing_links_take_the_yaw_correction() -> None:
