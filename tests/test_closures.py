@@ -353,40 +353,57 @@ def test_a_vo_whose_turns_are_a_fifth_short_still_closes() -> None:
     assert narrow.accepted == 0  # type: ignore[attr-defined]
 
 
-def _aliased_ring(side2: float) -> tuple[np.ndarray, list[int], list[FrameInputs]]:
-    """A corridor-like ring: a 20 x 20 square whose sides all look alike (a door every 4 units, four
-    templates repeating along every side), with distinctive corners (a template per corner and turn
-    frame), driven from mid-side once round, through the start, round the first corner again and 12
-    units on. The VO's yaw is exact but its length on the second side is ``side2`` times the truth, so
-    at the revisit the map is off by (side2 - 1) x 20 units across the start's side. Returns the truth
-    (x, y, yaw), the frames of the second pass's first-corner turn, and the inputs."""
-    from tests.test_expmap import _inputs
-
+def _ring_walk(sides: tuple[float, ...]) -> list[tuple[int, float, float, int, int, np.ndarray]]:
+    """A 20 x 20 square driven from mid-side at 0.4 units per frame, turning right angles in place over 15
+    frames between ``sides`` (their lengths). Per frame: its index, trans_v, the yaw change, where it is
+    (side index, or -1 - the corner's), its index within that side or turn, and the true (x, y, yaw,
+    path length) after it."""
     v, turn = 0.4, 15
-    moves: list[tuple[float, float, int]] = []  # (trans_v, yaw change, side index or -1 - corner)
-    for k, length in enumerate((10.0, 20.0, 20.0, 20.0, 20.0, 12.0)):
+    moves: list[tuple[float, float, int]] = []
+    for k, length in enumerate(sides):
         moves += [(v, 0.0, k)] * int(round(length / v))
-        if k < 5:
+        if k < len(sides) - 1:
             moves += [(0.0, math.pi / 2 / turn, -1 - k)] * turn
     x = y = yaw = s = 0.0
-    truth, corner, frames, seen = [], [], [], set()
+    out, within = [], 0
     for i, (dv, dyaw, where) in enumerate(moves):
-        turn_frame = sum(1 for m in moves[:i] if m[2] == where)
+        within = within + 1 if i and moves[i - 1][2] == where else 0
         yaw += dyaw
         x += dv * math.cos(yaw)
         y += dv * math.sin(yaw)
         s += dv
+        out.append((i, dv, dyaw, where, within, np.array([x, y, yaw, s])))
+    return out
+
+
+def _ring_inputs(i: int, pose: np.ndarray, trans_v: float, dyaw: float, vt: VtMatch) -> FrameInputs:
+    """One frame of ``_ring_walk`` with cells decoding the true pose."""
+    from tests.test_expmap import _inputs
+
+    x, y, yaw = pose[:3]
+    return _inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0), trans_v=trans_v, yaw_rot=dyaw,
+                   vt=vt)
+
+
+def _aliased_ring(side2: float) -> tuple[np.ndarray, list[int], list[FrameInputs]]:
+    """A corridor-like ring: the square of ``_ring_walk`` whose sides all look alike (a door every 4 units,
+    four templates repeating along every side), with distinctive corners (a template per corner and turn
+    frame), driven from mid-side once round, through the start, round the first corner again and 12
+    units on. The VO's yaw is exact but its length on the second side is ``side2`` times the truth, so
+    at the revisit the map is off by (side2 - 1) x 20 units across the start's side. Returns the truth
+    (x, y, yaw), the frames of the second pass's first-corner turn, and the inputs."""
+    truth, corner, frames, seen = [], [], [], set()
+    for i, dv, dyaw, where, within, pose in _ring_walk((10.0, 20.0, 20.0, 20.0, 20.0, 12.0)):
         if where >= 0:
-            t = 1 + int((s % 4.0) // 1.0)
+            t = 1 + int((pose[3] % 4.0) // 1.0)
         else:
-            t = 100 + 15 * ((-1 - where) % 4) + turn_frame  # corners 0 and 4 are the same place
+            t = 100 + 15 * ((-1 - where) % 4) + within  # corners 0 and 4 are the same place
         if where == -5:
             corner.append(i)
         vt = VtMatch(i, i, template_id=t, created=t not in seen)
         seen.add(t)
-        truth.append((x, y, yaw))
-        frames.append(_inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0),
-                              trans_v=dv * (side2 if where == 1 else 1.0), yaw_rot=dyaw, vt=vt))
+        truth.append(pose[:3])
+        frames.append(_ring_inputs(i, pose, dv * (side2 if where == 1 else 1.0), dyaw, vt))
     return np.array(truth), corner, frames
 
 
@@ -417,33 +434,19 @@ def _corridor_once(origin_score: float, door_score: float = 2.5) -> tuple[np.nda
     view fits with 1.0 on the first lap and ``origin_score`` on the revisit, and the doors beyond it fit
     with ``door_score`` on the revisit. Side 2's VO is 30 % long (6 units of drift: every repetition is
     within the odometric gate). Returns the truth and the inputs."""
-    from tests.test_expmap import _inputs
-
-    v, turn = 0.4, 15
-    moves: list[tuple[float, float, int]] = []
-    for k, length in enumerate((10.0, 20.0, 20.0, 20.0, 18.0)):
-        moves += [(v, 0.0, k)] * int(round(length / v))
-        if k < 4:
-            moves += [(0.0, math.pi / 2 / turn, -1 - k)] * turn
-    x = y = yaw = s = 0.0
     truth, frames, seen = [], [], set()
-    for i, (dv, dyaw, where) in enumerate(moves):
-        turn_frame = sum(1 for m in moves[:i] if m[2] == where)
-        yaw += dyaw
-        x += dv * math.cos(yaw)
-        y += dv * math.sin(yaw)
-        s += dv
+    for i, dv, dyaw, where, within, pose in _ring_walk((10.0, 20.0, 20.0, 20.0, 18.0)):
+        s = pose[3]
         if where >= 0:
             t = 1 + int((s % 4.0) // 1.0)
             home = s % 80.0 < 4.0  # the templates' own place: the start's first 4 units
             score = (2.5 if s < 80.0 else door_score) if not home else (1.0 if s < 80.0 else origin_score)
         else:
-            t, score = 100 + 15 * (-1 - where) + turn_frame, 1.0
+            t, score = 100 + 15 * (-1 - where) + within, 1.0
         vt = VtMatch(i, i, template_id=t, created=t not in seen, score=0.0 if t not in seen else score)
         seen.add(t)
-        truth.append((x, y, yaw))
-        frames.append(_inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0),
-                              trans_v=dv * (1.3 if where == 1 else 1.0), yaw_rot=dyaw, vt=vt))
+        truth.append(pose[:3])
+        frames.append(_ring_inputs(i, pose, dv * (1.3 if where == 1 else 1.0), dyaw, vt))
     return np.array(truth), frames
 
 
