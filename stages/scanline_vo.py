@@ -74,11 +74,12 @@ def _check_range(name: str, value: object) -> tuple[int, int]:
     return int(start), int(stop)
 
 
-def crop_range(name: str, value: tuple[int, int] | None, extent: int, what: str) -> tuple[int, int]:
-    """The crop ``value`` (None: the whole ``extent``) checked against an image ``extent`` pixels in
-    ``what`` ("height" or "width")."""
+def crop_range(name: str, value: tuple[int, int] | None, extent: int, what: str,
+               default: tuple[int, int] | None = None) -> tuple[int, int]:
+    """The crop ``value`` (None: ``default``, else the whole ``extent``) checked against an image ``extent``
+    pixels in ``what`` ("height" or "width")."""
     if value is None:
-        return 0, extent
+        return default if default is not None else (0, extent)
     if value[1] > extent:
         raise ValueError(f"{name}={value} exceeds the image {what} {extent}")
     return value
@@ -103,9 +104,17 @@ class ScanlineVoParams:
 
     yaw_rows: tuple[int, int] | None = None
     """Rows of the input image used for the yaw/translation sub-image, 0-based half-open
-    ``(start, stop)``, pixels; None: every row. NeuroSLAM's ``ODO_IMG_YAW_ROT_Y_RANGE = 1:270`` is
-    every row of its 480x270 frames, and None keeps that meaning for frames of any other size
-    (a fixed (0, 270) would silently read only the top-left corner of a larger frame)."""
+    ``(start, stop)``, pixels; None: the rows ``yaw_band`` gives, for frames of any size (a fixed
+    range would silently read only the top of a larger frame)."""
+
+    yaw_band: tuple[float, float] = (0.0, 1.0)
+    """The rows of the yaw/translation sub-image as fractions of the image height, ``(start, stop)``,
+    used when ``yaw_rows`` is None. The default is NeuroSLAM's every row (``ODO_IMG_YAW_ROT_Y_RANGE =
+    1:270`` of its 480x270 frames). ``(0.25, 0.75)``, the middle half, leaves out the floor and ceiling,
+    which stream past in forward motion and shift on a ramp: on the carpark routes the maps improve a
+    lot (seed 6: 0.76 -> 0.48 x the VO; carpark-loops seed 6 0.51 -> 0.27), but in a 3 m corridor the
+    VO loses the floor's and ceiling's lines and drifts twice as much (corridor-ring seed 1: VO 5.3 ->
+    11.2 m, revisit recall 0.86 -> 0.48), so it is not the default (README, "What changed")."""
 
     yaw_cols: tuple[int, int] | None = None
     """Columns of the input image used for the yaw/translation sub-image, 0-based half-open,
@@ -191,6 +200,12 @@ class ScanlineVoParams:
                 object.__setattr__(self, name, _check_range(name, getattr(self, name)))
         for name in ("yaw_resize", "height_resize"):
             object.__setattr__(self, name, _check_size(name, getattr(self, name)))
+        band = self.yaw_band
+        if (not isinstance(band, (tuple, list)) or len(band) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in band)
+                or not 0.0 <= band[0] < band[1] <= 1.0):
+            raise ValueError(f"yaw_band must be fractions (start, stop) with 0 <= start < stop <= 1, got {band!r}")
+        object.__setattr__(self, "yaw_band", (float(band[0]), float(band[1])))
 
         for name in (
             "fov_deg",
@@ -567,7 +582,10 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
     if len(image_shape) != 2:
         raise ValueError(f"image_shape must be (rows, cols), got {image_shape!r}")
     rows, cols = (int(v) for v in image_shape)
-    yr0, yr1 = yaw_rows = crop_range("yaw_rows", params.yaw_rows, rows, "height")
+    yaw_band = (round(params.yaw_band[0] * rows), round(params.yaw_band[1] * rows))
+    if yaw_band[1] <= yaw_band[0]:
+        raise ValueError(f"yaw_band={params.yaw_band} leaves no row of a {rows}-row image")
+    yr0, yr1 = yaw_rows = crop_range("yaw_rows", params.yaw_rows, rows, "height", yaw_band)
     yc0, yc1 = yaw_cols = crop_range("yaw_cols", params.yaw_cols, cols, "width")
     hr0, hr1 = height_rows = crop_range("height_rows", params.height_rows, rows, "height")
     hc0, hc1 = height_cols = crop_range("height_cols", params.height_cols, cols, "width")

@@ -568,6 +568,27 @@ def test_default_crops_are_the_whole_frame_at_any_size() -> None:
     assert build_kernels(ScanlineVoParams(), (360, 640)).yaw_cols == (0, 640)
 
 
+def test_yaw_band_is_a_share_of_the_frame_height() -> None:
+    # The middle half of a 270-row frame is rows 68-202, whatever the frame size; explicit rows win.
+    rng = np.random.default_rng(9)
+    frames = [rng.integers(0, 256, size=(270, 480), dtype=np.uint8) for _ in range(3)]
+    band = build_kernels(ScanlineVoParams(yaw_band=(0.25, 0.75)), (270, 480))
+    rows = build_kernels(ScanlineVoParams(yaw_rows=(68, 202)), (270, 480))
+    assert band.yaw_rows == (68, 202) and band.height_rows == (0, 270) and not band.same_crop
+    states = [init_state(band), init_state(rows)]
+    for i, img in enumerate(frames):
+        states[0], a = step(band, states[0], img, i)
+        states[1], b = step(rows, states[1], img, i)
+        assert a == b
+    assert build_kernels(ScanlineVoParams(yaw_band=(0.25, 0.75)), (360, 640)).yaw_rows == (90, 270)
+    assert build_kernels(ScanlineVoParams(yaw_band=(0.25, 0.75), yaw_rows=(0, 100)), (360, 640)).yaw_rows == (0, 100)
+    for bad in ((0.5, 0.5), (-0.1, 0.5), (0.2, 1.1), (0.3,)):
+        with pytest.raises(ValueError, match="yaw_band"):
+            ScanlineVoParams(yaw_band=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="yaw_band"):
+        build_kernels(ScanlineVoParams(yaw_band=(0.5, 0.6)), (4, 8))
+
+
 def test_step_rejects_wrong_images() -> None:
     kernels = build_kernels(ScanlineVoParams(), (270, 480))
     state = init_state(kernels)
