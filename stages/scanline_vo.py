@@ -110,11 +110,12 @@ class ScanlineVoParams:
     yaw_band: tuple[float, float] = (0.0, 1.0)
     """The rows of the yaw/translation sub-image as fractions of the image height, ``(start, stop)``,
     used when ``yaw_rows`` is None. The default is NeuroSLAM's every row (``ODO_IMG_YAW_ROT_Y_RANGE =
-    1:270`` of its 480x270 frames). ``(0.25, 0.75)``, the middle half, leaves out the floor and ceiling,
-    which stream past in forward motion and shift on a ramp: on the carpark routes the maps improve a
-    lot (seed 6: 0.76 -> 0.48 x the VO; carpark-loops seed 6 0.51 -> 0.27), but in a 3 m corridor the
-    VO loses the floor's and ceiling's lines and drifts twice as much (corridor-ring seed 1: VO 5.3 ->
-    11.2 m, revisit recall 0.86 -> 0.48), so it is not the default (README, "What changed")."""
+    1:270`` of its 480x270 frames). A middle band leaves out the floor and ceiling, which stream past in
+    forward motion and shift on a ramp: on the carpark routes the maps improve a lot (``(0.25, 0.75)``,
+    carpark seed 6: 0.76 -> 0.48 x the VO; ``(0.15, 0.85)``, carpark seeds 1-5: 0.42-0.64 -> 0.28-0.41),
+    but in a 3 m corridor the VO loses the floor's and ceiling's lines (``(0.25, 0.75)``: corridor-ring
+    seed 1's revisit recall 0.86 -> 0.48), and ``(0.15, 0.85)`` took a false closure on carpark-loops
+    seed 2 and left corridor seed 3 recalling 0.28, so neither is the default (README, "What changed")."""
 
     yaw_cols: tuple[int, int] | None = None
     """Columns of the input image used for the yaw/translation sub-image, 0-based half-open,
