@@ -74,12 +74,11 @@ def _check_range(name: str, value: object) -> tuple[int, int]:
     return int(start), int(stop)
 
 
-def crop_range(name: str, value: tuple[int, int] | None, extent: int, what: str,
-               default: tuple[int, int] | None = None) -> tuple[int, int]:
-    """The crop ``value`` (None: ``default``, else the whole ``extent``) checked against an image ``extent``
-    pixels in ``what`` ("height" or "width")."""
+def crop_range(name: str, value: tuple[int, int] | None, extent: int, what: str) -> tuple[int, int]:
+    """The crop ``value`` (None: the whole ``extent``) checked against an image ``extent`` pixels in
+    ``what`` ("height" or "width")."""
     if value is None:
-        return default if default is not None else (0, extent)
+        return 0, extent
     if value[1] > extent:
         raise ValueError(f"{name}={value} exceeds the image {what} {extent}")
     return value
@@ -498,13 +497,13 @@ class ScanlineVoKernels:
     trimmed resized image is ``R_r (X @ height_col_sums[k + S])``."""
 
     yaw_rows: tuple[int, int]
-    """``params.yaw_rows`` for this image size (None resolved to every row)."""
+    """``params.yaw_rows`` for this image size (None resolved to the rows of ``params.yaw_band``)."""
 
     yaw_cols: tuple[int, int]
     """``params.yaw_cols`` for this image size."""
 
     height_rows: tuple[int, int]
-    """``params.height_rows`` for this image size."""
+    """``params.height_rows`` for this image size (None resolved to every row)."""
 
     height_cols: tuple[int, int]
     """``params.height_cols`` for this image size."""
@@ -583,10 +582,12 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
     if len(image_shape) != 2:
         raise ValueError(f"image_shape must be (rows, cols), got {image_shape!r}")
     rows, cols = (int(v) for v in image_shape)
-    yaw_band = (round(params.yaw_band[0] * rows), round(params.yaw_band[1] * rows))
-    if yaw_band[1] <= yaw_band[0]:
-        raise ValueError(f"yaw_band={params.yaw_band} leaves no row of a {rows}-row image")
-    yr0, yr1 = yaw_rows = crop_range("yaw_rows", params.yaw_rows, rows, "height", yaw_band)
+    yaw_rows = params.yaw_rows
+    if yaw_rows is None:
+        yaw_rows = (round(params.yaw_band[0] * rows), round(params.yaw_band[1] * rows))
+        if yaw_rows[1] <= yaw_rows[0]:
+            raise ValueError(f"yaw_band={params.yaw_band} leaves no row of a {rows}-row image")
+    yr0, yr1 = yaw_rows = crop_range("yaw_rows", yaw_rows, rows, "height")
     yc0, yc1 = yaw_cols = crop_range("yaw_cols", params.yaw_cols, cols, "width")
     hr0, hr1 = height_rows = crop_range("height_rows", params.height_rows, rows, "height")
     hc0, hc1 = height_cols = crop_range("height_cols", params.height_cols, cols, "width")

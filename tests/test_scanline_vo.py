@@ -587,6 +587,8 @@ def test_yaw_band_is_a_share_of_the_frame_height() -> None:
             ScanlineVoParams(yaw_band=bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="yaw_band"):
         build_kernels(ScanlineVoParams(yaw_band=(0.5, 0.6)), (4, 8))
+    # Explicit rows make the band irrelevant, even where it would leave no row.
+    assert build_kernels(ScanlineVoParams(yaw_band=(0.5, 0.6), yaw_rows=(0, 4)), (4, 8)).yaw_rows == (0, 4)
 
 
 def test_step_rejects_wrong_images() -> None:
