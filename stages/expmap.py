@@ -161,6 +161,21 @@ class ExpmapParams:
     9 false closures at 0.35). Over the corridor routes, seeds 1-8, 0.2-0.45 close every one and none
     falsely; at 0.5 corridor seed 3 does not close (README, "Loop closure on several routes")."""
 
+    weak_view_ratio: float = 0.3
+    """A far match whose view fits its template more than this share worse (score ratio minus 1,
+    dimensionless) than the best view that confirmed a hypothesis is weak evidence about that hypothesis:
+    failing to confirm it does not end its run of frames as the only place the view fits (``seq_matches``).
+    On the plain corridor's revisit the views of the templates' own place fit at 1.3-1.6, and between
+    them views of the doors (2.0-2.8) match the doors' templates, whose nodes one door on were rivals; each
+    such frame restarted the true hypothesis's run, and the closure waited 27 frames. 0: every far match
+    counts."""
+
+    reentry_anchors: bool = True
+    """Re-entering a near node of an earlier visit (made at least ``min_loop`` ago) restarts the odometric
+    plausibility's distance and turn (``corr_xy``, ``corr_yaw_deg``), as an accepted closure does: the map
+    stands on that node, so the drift a later closure may correct is the odometry's from there. False: only
+    accepted far closures restart them."""
+
     cells_far: bool = False
     """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
     default: the cells integrate the same odometry as the map, so a far match is the torus aliasing or the
@@ -318,10 +333,10 @@ class ExpmapParams:
             raise ValueError(f"cells_per_ring must be > 0, got {self.cells_per_ring}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "alternate_ratio", "fit_ratio", "height_gate",
-                     "height_rate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor", "corr_xy",
-                     "corr_rate", "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn", "odo_turn_xy",
-                     "odo_climb_yaw", "closure_xy", "closure_yaw", "kernel"):
+        for name in ("near_xy", "near_xy_cells", "near_yaw_deg", "alternate_ratio", "fit_ratio", "weak_view_ratio",
+                     "height_gate", "height_rate", "seq_xy", "seq_yaw_deg", "min_loop", "unique_gap", "rival_factor",
+                     "corr_xy", "corr_rate", "corr_yaw_deg", "corr_turn_rate", "odo_xy", "odo_yaw", "odo_turn",
+                     "odo_turn_xy", "odo_climb_yaw", "closure_xy", "closure_yaw", "kernel"):
             value = getattr(self, name)
             if not _finite(value) or (value < 0 and name != "kernel"):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -357,6 +372,9 @@ class Sequence:
     at: tuple[float, float] = (0.0, 0.0)
     """The map's pose (x, y) when ``delta`` was implied: a correction that turns the map by ``delta``'s yaw
     moves each later pose by a rotated share of the way since (``predicted``)."""
+    fit: float = math.inf
+    """The best (lowest) template score of the views that implied or confirmed it (inf without templates):
+    a view fitting far worse is weak evidence about it (``weak_view_ratio``)."""
 
     def predicted(self, now: np.ndarray) -> np.ndarray:
         """The (x, y) correction this hypothesis implies at the map's current pose ``now`` (x, y, ...): the
@@ -438,9 +456,9 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
-    # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio; 4: fit_ratio (a replay
-    # of an older map notes the change)
-    VERSION: ClassVar[int] = 4
+    # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio; 4: fit_ratio; 5:
+    # reentry_anchors, weak_view_ratio (a replay of an older map notes the change)
+    VERSION: ClassVar[int] = 5
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),
@@ -638,7 +656,10 @@ class ExpmapStage:
             near &= primary
         if near.any():
             # The same place in the map as it stands: re-enter the nearest such node.
-            self._activate(state, int(cand[near][np.argmin(dxy[near])]))
+            pick = int(np.flatnonzero(near)[np.argmin(dxy[near])])
+            self._activate(state, int(cand[pick]))
+            if ctx.reentry_anchors and age[pick] >= ctx.min_loop:
+                state.travelled = state.turned = 0.0
             state.prev_template = template
             return
         closing = primary & fitting  # the alternates' nodes, and the poorer fits, only re-enter near
@@ -663,7 +684,8 @@ class ExpmapStage:
             wide_yaw = ctx.corr_yaw_deg + ctx.corr_turn_rate * state.turned
             wide = far & (dxy <= ctx.rival_factor * wide_xy) & (dyaw <= ctx.rival_factor * wide_yaw)
             if self._verify(ctx, state, cand, score, delta, plausible, wide,
-                            self._echoes(ctx, state, cand, age, level), frame, now):
+                            self._echoes(ctx, state, cand, age, level), frame, now,
+                            math.inf if vt is None else vt.score):
                 state.prev_template = template
                 return
         elif fresh and old.any():
@@ -690,7 +712,7 @@ class ExpmapStage:
 
     def _verify(self, ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, score: np.ndarray,
                 delta: np.ndarray, plausible: np.ndarray, wide: np.ndarray, echo: np.ndarray, frame: int,
-                now: np.ndarray) -> bool:
+                now: np.ndarray, view: float = math.inf) -> bool:
         """Feed one far match into the hypothesis tracking; True when it completed a verified closure.
 
         Every visit (run of nodes made less than ``unique_gap`` apart) among the candidates is a hypothesis
@@ -736,15 +758,15 @@ class ExpmapStage:
                 sel = idx[agree]
                 i = int(sel[np.lexsort((dpos[agree], score[sel]))[0]])
                 grown.append(Sequence(int(cand[i]), frame, tuple(float(v) for v in delta[:, i]), h.count + 1,
-                                      bool(acceptable[member[i]]), h.run + 1 if unique else 0, at))
-            elif fits.any():
-                grown.append(h)  # the same node again: no new evidence either way
+                                      bool(acceptable[member[i]]), h.run + 1 if unique else 0, at, min(h.fit, view)))
+            elif fits.any() or (ctx.weak_view_ratio > 0 and view > h.fit * (1.0 + ctx.weak_view_ratio)):
+                grown.append(h)  # the same node again, or a view too poor to speak against it: no new evidence
             else:
                 grown.append(replace(h, run=0))  # not confirmed this frame
         for v in np.flatnonzero(~explained):
             i = self._best(visits[v], score, delta)
             grown.append(Sequence(int(cand[i]), frame, tuple(float(x) for x in delta[:, i]), 1, bool(acceptable[v]),
-                                  int(unique), at))
+                                  int(unique), at, view))
         state.hyps = tuple(grown)
         in_a_row = [h for h in grown if h.old and h.run >= ctx.seq_matches]
         only_live = [h for h in grown if h.old and h.count >= ctx.seq_matches and len(grown) == 1]

@@ -141,6 +141,15 @@ class ScanlineVoParams:
     """Horizontal field of view covered by the yaw crop, degrees (``FOV_HORI_DEGREE``). One
     profile sample of offset is ``fov_deg / yaw_resize[1]`` degrees of yaw."""
 
+    equal_angle: bool = False
+    """Resample the column profile to equal steps of viewing angle before matching (a linear map folded
+    into the resize kernel, so it costs nothing per frame). A pinhole's columns are not equal steps of
+    angle: one column near the centre spans ``1.17 x fov_deg / width`` degrees at 75 degrees, one at the
+    edge ``0.74 x``, so NeuroSLAM's ``offset * fov_deg / width`` under-reads a turn whose profile shift is
+    carried by central texture (measured turn gains 0.86-0.94 on our synthetic routes; 0.90-1.00 with
+    this). Assumes a pinhole whose optical axis is the centre of ``yaw_cols`` and whose field of view
+    over them is ``fov_deg``. False: NeuroSLAM's pixel columns."""
+
     yaw_scale: float = 1.0
     """Dimensionless gain on the yaw estimate (``ODO_YAW_ROT_V_SCALE``)."""
 
@@ -225,6 +234,10 @@ class ScanlineVoParams:
             object.__setattr__(self, name, float(value))
         if self.fov_deg <= 0.0:
             raise ValueError(f"fov_deg must be > 0 degrees, got {self.fov_deg}")
+        if not isinstance(self.equal_angle, bool):
+            raise ValueError(f"equal_angle must be true or false, got {self.equal_angle!r}")  # noqa: TRY004
+        if self.equal_angle and self.fov_deg >= 180.0:
+            raise ValueError(f"equal_angle needs a pinhole's fov_deg < 180 degrees, got {self.fov_deg}")
         for name in ("max_yaw_rot_deg", "max_trans_v", "max_height_v"):
             if getattr(self, name) < 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -577,6 +590,24 @@ class ScanlineVoResult:
     """Whether the mode's height value passed ``max_height_v``."""
 
 
+def _equal_angle_matrix(n: int, fov_deg: float) -> np.ndarray:
+    """(n, n) linear interpolation from ``n`` pixel-column samples of a centred pinhole with field of
+    view ``fov_deg`` to ``n`` samples at equal steps of viewing angle (``equal_angle``)."""
+    if n == 1:
+        return np.ones((1, 1))
+    half = math.radians(fov_deg) / 2.0
+    angles = ((np.arange(n) + 0.5) / n - 0.5) * 2.0 * half
+    # Where each angle's ray meets the resized columns, in sample units (sample j's centre is j).
+    x = np.clip((np.tan(angles) / (2.0 * math.tan(half)) + 0.5) * n - 0.5, 0.0, n - 1.0)
+    left = np.minimum(np.floor(x).astype(np.intp), n - 2)
+    frac = x - left
+    out = np.zeros((n, n), dtype=np.float64)
+    rows = np.arange(n)
+    out[rows, left] = 1.0 - frac
+    out[rows, left + 1] += frac
+    return out
+
+
 def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> ScanlineVoKernels:
     """Precompute the profile kernels for images of ``image_shape`` = (rows, cols)."""
     if len(image_shape) != 2:
@@ -604,6 +635,8 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
         kept = h_c[k:] if k >= 0 else h_c[: m + k]
         col_sums[k + s] = kept.sum(axis=0)
 
+    if params.equal_angle:
+        yaw_c = _equal_angle_matrix(params.yaw_resize[1], params.fov_deg) @ yaw_c
     yaw_idx, yaw_w = _band(yaw_c)
     h_idx, h_w = _band(h_r)
     return ScanlineVoKernels(

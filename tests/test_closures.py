@@ -437,17 +437,23 @@ def _corridor_once(origin_score: float, door_score: float = 2.5) -> tuple[np.nda
     truth, frames, seen = [], [], set()
     for i, dv, dyaw, where, within, pose in _ring_walk((10.0, 20.0, 20.0, 20.0, 18.0)):
         s = pose[3]
-        if where >= 0:
-            t = 1 + int((s % 4.0) // 1.0)
-            home = s % 80.0 < 4.0  # the templates' own place: the start's first 4 units
-            score = (2.5 if s < 80.0 else door_score) if not home else (1.0 if s < 80.0 else origin_score)
-        else:
-            t, score = 100 + 15 * (-1 - where) + within, 1.0
-        vt = VtMatch(i, i, template_id=t, created=t not in seen, score=0.0 if t not in seen else score)
-        seen.add(t)
+        t = 1 + int((s % 4.0) // 1.0)
+        home = s % 80.0 < 4.0  # the templates' own place: the start's first 4 units
+        score = (2.5 if s < 80.0 else door_score) if not home else (1.0 if s < 80.0 else origin_score)
         truth.append(pose[:3])
-        frames.append(_ring_inputs(i, pose, dv * (1.3 if where == 1 else 1.0), dyaw, vt))
+        frames.append(_door_frame(i, pose, dv, dyaw, where, within, (t, score), seen))
     return np.array(truth), frames
+
+
+def _door_frame(i: int, pose: np.ndarray, dv: float, dyaw: float, where: int, within: int,
+                side: tuple[int, float], seen: set[int]) -> FrameInputs:
+    """One frame of the door rings: on a side, the template and score ``side``; in a turn, a template of its
+    own per frame (score 1.0). A template not in ``seen`` is created here (score 0). Side 2's VO is 30 %
+    long."""
+    t, score = side if where >= 0 else (100 + 15 * (-1 - where) + within, 1.0)
+    vt = VtMatch(i, i, template_id=t, created=t not in seen, score=0.0 if t not in seen else score)
+    seen.add(t)
+    return _ring_inputs(i, pose, dv * (1.3 if where == 1 else 1.0), dyaw, vt)
 
 
 def test_a_template_reused_at_repetitions_closes_at_its_own_place() -> None:
@@ -480,6 +486,80 @@ def test_a_poorer_fit_still_re_enters_the_node_the_map_is_at() -> None:
     closed = int(np.argmax(on_first))
     assert on_first.any() and closed < 12
     assert np.mean(on_first[closed:]) > 0.9
+
+
+def _corridor_interleaved() -> tuple[np.ndarray, int, list[FrameInputs]]:
+    """``_corridor_once`` with two families of door templates, A (templates 1-4) and B (5-8), made at the start's
+    first and second 4 units and reused at every other door (score 2.5). On the revisit the start's views
+    fit their own templates at 1.5, but every other frame of the first 4 units is a view of a door that
+    matches B (2.5): B's nodes, one door on and beyond, are rival places at those frames (the plain
+    corridor's seed 4 at 630-656). Returns the truth, the revisit's first frame and the inputs."""
+    truth, frames, seen, first = [], [], set(), -1
+    for i, dv, dyaw, where, within, pose in _ring_walk((10.0, 20.0, 20.0, 20.0, 20.0, 18.0)):
+        s = pose[3]
+        k = int((s % 4.0) // 1.0)
+        t = 1 + k + (4 if int(s // 4.0) % 2 else 0)
+        home = s % 80.0 < 8.0  # the templates' own places
+        score = 2.5 if not home else (1.0 if s < 80.0 else 1.5)
+        if s >= 80.0:
+            first = i if first < 0 else first
+            if s % 80.0 < 4.0 and i % 2 and where >= 0:
+                t, score = 5 + k, 2.5
+        truth.append(pose[:3])
+        frames.append(_door_frame(i, pose, dv, dyaw, where, within, (t, score), seen))
+    return np.array(truth), first, frames
+
+
+def test_a_poorly_fitting_view_does_not_break_the_run_of_a_good_match() -> None:
+    """On the revisit the start's views fit their templates at 1.5 and every other frame, a door view fitting
+    at 2.5, makes the doors one template family away rival places. Those views fit too poorly to speak
+    about the hypothesis confirmed at 1.5 (``weak_view_ratio``: 2.5 > 1.3 x 1.5), so its run of unique
+    matches goes on and the loop closes within the start's first 4 units (10 frames); when every far match
+    counts (``weak_view_ratio=0``), each door view restarts the run and the closure waits until the door
+    views stop."""
+    truth, first, frames = _corridor_interleaved()
+
+    def closed_at(state: object) -> int:
+        links = [(a, b, d) for a, b, d in _long_links(state, truth) if max(a, b) >= first]
+        assert links and all(d < 2.0 for _a, _b, d in links), links
+        return min(max(a, b) for a, b, _d in links) - first
+
+    assert closed_at(_run(frames)[0]) < 10
+    assert closed_at(_run(frames, weak_view_ratio=0.0)[0]) >= 10
+
+
+def _second_lap_alias(ahead: int) -> tuple[np.ndarray, list[FrameInputs]]:
+    """The square of ``_ring_walk`` driven 1.6 times from mid-side with an exact VO and a template every two
+    frames of the lap (260 frames), so from the revisit on the map re-enters the first lap's nodes one
+    after another; on the second lap's third side, from 46 units past the start for 10 frames, the views
+    match the place ``ahead`` frames further on instead (a repeated segment). Returns the truth and the
+    inputs."""
+    truth, frames, seen = [], [], set()
+    for i, dv, dyaw, _where, _within, pose in _ring_walk((10.0, 20.0, 20.0, 20.0, 20.0, 20.0, 20.0)):
+        place = i % 260 + (ahead if 375 <= i < 385 else 0)
+        t = 1 + place // 2
+        vt = VtMatch(i, i, template_id=t, created=t not in seen)
+        seen.add(t)
+        truth.append(pose[:3])
+        frames.append(_ring_inputs(i, pose, dv, dyaw, vt))
+    return np.array(truth), frames
+
+
+def test_re_entering_the_first_lap_narrows_the_gate_for_a_repeated_segment() -> None:
+    """On the second lap the map re-enters the first lap's nodes, so it is where they are; 46 units on, views
+    of the place 8 units ahead are a repeated segment, not drift. Re-entry restarts the odometric gate
+    (``reentry_anchors``), which then refuses them; counted only from the last verified closure (here: the
+    start), the gate had grown to 30 units and took them (corridor-twice seed 1 with ``vo.equal_angle``:
+    10 false closures one 12 m segment off; none with re-entry anchoring)."""
+    truth, frames = _second_lap_alias(20)
+    state, traj = _run(frames)
+    links = _long_links(state, truth)
+    assert links and all(d < 2.0 for _a, _b, d in links), links
+    assert state.accepted == 0 and state.rejected > 0  # type: ignore[attr-defined]
+    made = state.graph.frame[np.asarray(traj.node_id)][260:]  # type: ignore[attr-defined]
+    assert np.mean(made < 260) > 0.9  # the second lap stays on the first lap's nodes
+    loose, _ = _run(frames, reentry_anchors=False)
+    assert loose.accepted >= 1 and any(d > 6.0 for _a, _b, d in _long_links(loose, truth))  # type: ignore[attr-defined]
 
 
 def test_climbing_links_take_the_yaw_correction() -> None:

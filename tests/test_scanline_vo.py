@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 from pathlib import Path
 
@@ -598,3 +599,98 @@ def test_step_rejects_wrong_images() -> None:
         step(kernels, state, np.zeros((270, 479), np.uint8), 0)
     with pytest.raises(TypeError):
         step(kernels, state, np.zeros((270, 480), np.int32), 0)
+
+
+# ------------------------------------------------------------------------------------------
+# equal_angle: the column profile at equal steps of viewing angle
+# ------------------------------------------------------------------------------------------
+
+
+def _panorama_frame(yaw_deg: float, lit: tuple[float, float], fov_deg: float = 75.0) -> np.ndarray:
+    """A level pinhole's view, turned ``yaw_deg``, of a scene at infinity (pure rotation: no parallax)
+    whose texture is a pattern of bars between azimuths ``lit`` (degrees), dark elsewhere."""
+    width = 480
+    f = 0.5 * width / math.tan(math.radians(fov_deg) / 2)
+    azimuth = yaw_deg + np.degrees(np.arctan((np.arange(width) + 0.5 - width / 2) / f))
+    bars = 0.5 + 0.5 * np.sin(np.radians(azimuth) * 40.0) * np.sin(np.radians(azimuth) * 17.0)
+    column = np.where((azimuth >= lit[0]) & (azimuth <= lit[1]), 40.0 + 200.0 * bars, 20.0)
+    return np.repeat(column[None, :], 270, axis=0).round().astype(np.uint8)
+
+
+@pytest.mark.parametrize("lit,pixel_reads", [((-12.0, 12.0), "short"), ((30.0, 70.0), "long")])
+def test_equal_angle_reads_a_pure_turn_wherever_the_texture_is(lit: tuple[float, float], pixel_reads: str) -> None:
+    # 2.5 degrees a frame is 8 equal-angle samples (75 / 240 degrees each). In pixel columns it is 6.8
+    # samples at the centre (read as 7: 2.19 degrees) and 9 at 30 degrees off the axis (2.81 degrees).
+    turn = 2.5
+    frames = [_panorama_frame(i * turn, lit) for i in range(5)]
+    totals = {}
+    for equal_angle in (False, True):
+        kernels = build_kernels(ScanlineVoParams(equal_angle=equal_angle), frames[0].shape)
+        state = init_state(kernels)
+        total = 0.0
+        for i, img in enumerate(frames):
+            state, res = step(kernels, state, img, i)
+            if i:
+                total += math.degrees(res.yaw_rot_v_rad)
+        totals[equal_angle] = total
+    truth = 4 * turn
+    assert abs(abs(totals[True]) - truth) <= 0.32, totals
+    if pixel_reads == "short":
+        assert abs(totals[False]) < truth - 1.0, totals
+    else:
+        assert abs(totals[False]) > truth + 0.6, totals
+
+
+def test_equal_angle_profile_is_the_pixel_profile_resampled() -> None:
+    # Folded into the resize kernel, the resampling must equal interpolating the pixel profile at the
+    # columns where equal steps of angle meet the image.
+    rng = np.random.default_rng(21)
+    img = rng.integers(0, 256, size=(270, 480), dtype=np.uint8).astype(np.float64)
+    for fov in (60.0, 75.0, 120.0):
+        px = column_profile(build_kernels(ScanlineVoParams(fov_deg=fov), img.shape), img)
+        ea = column_profile(build_kernels(ScanlineVoParams(fov_deg=fov, equal_angle=True), img.shape), img)
+        half = math.radians(fov) / 2
+        angles = ((np.arange(240) + 0.5) / 240 - 0.5) * 2 * half
+        at = (np.tan(angles) / math.tan(half) + 1.0) * 120.0 - 0.5
+        np.testing.assert_allclose(ea, np.interp(at, np.arange(240), px), rtol=1e-12)
+    with pytest.raises(ValueError, match="equal_angle"):
+        ScanlineVoParams(equal_angle=True, fov_deg=180.0)
+    with pytest.raises(ValueError, match="equal_angle"):
+        ScanlineVoParams(equal_angle=1)  # type: ignore[arg-type]
+
+
+def _camera_yaw_steps(poses: np.ndarray) -> np.ndarray:
+    """Per-frame rotation about the camera's own vertical (y) axis, radians, from KITTI 3x4 poses."""
+    steps = []
+    for a, b in itertools.pairwise(poses):
+        rel = a[:, :3].T @ b[:, :3]
+        angle = math.acos(max(-1.0, min(1.0, (np.trace(rel) - 1.0) / 2.0)))
+        scale = 0.5 if angle < 1e-9 else angle / (2.0 * math.sin(angle))
+        steps.append(scale * (rel[0, 2] - rel[2, 0]))
+    return np.array(steps)
+
+
+def test_equal_angle_reads_kitti07_turns_at_their_true_size() -> None:
+    # KITTI's camera is a pinhole of 81.8 degrees (configs/kitti.toml). Measured: pixel columns read its
+    # turns at 0.92 of their size with a per-frame yaw RMSE of 0.51 degrees; equal-angle at 1.02 and 0.37.
+    _load_reference()
+    poses_file = IMAGE_DIR.parent / "poses.txt"
+    if not poses_file.is_file():
+        pytest.skip(f"shared data not found beside the repo: need {poses_file}")
+    images = _kitti_images()
+    truth = _camera_yaw_steps(np.loadtxt(poses_file).reshape(-1, 3, 4)[: len(images)])
+    turning = np.abs(truth) > math.radians(0.5)
+    gains, errors = {}, {}
+    for equal_angle in (False, True):
+        kernels = build_kernels(ScanlineVoParams(fov_deg=81.8, equal_angle=equal_angle), images[0].shape)
+        state = init_state(kernels)
+        yaw = []
+        for i, img in enumerate(images):
+            state, res = step(kernels, state, img, i)
+            yaw.append(res.yaw_rot_v_rad)
+        measured = np.array(yaw[1:]) * np.sign(np.dot(yaw[1:], truth))  # the VO's sign convention is its own
+        gains[equal_angle] = np.sum(measured[turning] * np.sign(truth[turning])) / np.sum(np.abs(truth[turning]))
+        errors[equal_angle] = math.degrees(float(np.sqrt(np.mean((measured - truth) ** 2))))
+    assert turning.sum() > 50
+    assert abs(gains[True] - 1.0) < 0.04 and gains[False] < 0.95, gains
+    assert errors[True] < 0.85 * errors[False], errors
