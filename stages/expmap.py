@@ -22,11 +22,12 @@ one (only with ``/vt/match``, unless ``cells_far``: cell states alone never clos
 whose view the template fitted about as well as it fits the view now (``fit_ratio``: ``vt`` reuses a
 template wherever a view repeats, and a much better fit singles out the template's own place), on the
 same deck (``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
-within the odometric gate (the drift allowed since the last accepted closure, or since the candidate was made
-if that is shorter). Each visit the view fits is a hypothesis; a closure is taken once one plausible
-hypothesis has been confirmed ``seq_matches`` times either in a row as the only place the view fits, or while
-no other hypothesis (rivals included: places just outside the gate, ``rival_factor``, and repetitions of the
-stretch just behind) is being confirmed.
+within the odometric gate (the drift allowed since the last accepted closure or re-entry of an earlier
+visit's node, ``reentry_anchors``, or since the candidate was made if that is shorter). Each visit the view
+fits is a hypothesis; a closure is taken once one plausible hypothesis has been confirmed ``seq_matches``
+times either in a row as the only place the view fits (a view fitting far worse than the hypothesis's best,
+``weak_view_ratio``, does not break the row), or while no other hypothesis (rivals included: places just
+outside the gate, ``rival_factor``, and repetitions of the stretch just behind) is being confirmed.
 
 Activating an existing node other than the active one is a loop closure: a link from the active node to it
 (when that link does not exist yet) carries the motion dead-reckoned since the active node, the dead
@@ -712,8 +713,9 @@ class ExpmapStage:
 
     def _verify(self, ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, score: np.ndarray,
                 delta: np.ndarray, plausible: np.ndarray, wide: np.ndarray, echo: np.ndarray, frame: int,
-                now: np.ndarray, view: float = math.inf) -> bool:
-        """Feed one far match into the hypothesis tracking; True when it completed a verified closure.
+                now: np.ndarray, view: float) -> bool:
+        """Feed one far match into the hypothesis tracking; True when it completed a verified closure. ``view``
+        is the template's score on this frame's view (inf without templates).
 
         Every visit (run of nodes made less than ``unique_gap`` apart) among the candidates is a hypothesis
         about the map's correction: the plausible ones (within the odometric gate) can close, the rivals

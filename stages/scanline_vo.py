@@ -148,7 +148,8 @@ class ScanlineVoParams:
     edge ``0.74 x``, so NeuroSLAM's ``offset * fov_deg / width`` under-reads a turn whose profile shift is
     carried by central texture (measured turn gains 0.86-0.94 on our synthetic routes; 0.90-1.00 with
     this). Assumes a pinhole whose optical axis is the centre of ``yaw_cols`` and whose field of view
-    over them is ``fov_deg``. False: NeuroSLAM's pixel columns."""
+    over them is ``fov_deg``. The height profile still drops the offset's count of resized pixel columns
+    (spec (a), Height step 2). False: NeuroSLAM's pixel columns."""
 
     yaw_scale: float = 1.0
     """Dimensionless gain on the yaw estimate (``ODO_YAW_ROT_V_SCALE``)."""
