@@ -425,6 +425,9 @@ def score_closures(node_frame: np.ndarray, link_from: np.ndarray, link_to: np.nd
 #    Its RMSE (aligned as the table) is what perfect place recognition gives over this odometry under
 #    that model. It is a reference, not a bound: the VO's distortion of a stretch driven once stays in
 #    it, and a revisit keeps its own odometry, where a map that re-enters the first visit's nodes drops it.
+#    Two variants tell what of the VO limits it: the same solve with each link's length (``d_xy``) taken
+#    from the ground truth (in VO units), the VO's turns kept, and with each link's turn (``facing``)
+#    from the ground truth, the VO's lengths kept.
 
 ORACLE_DIST_M = 1.0
 ORACLE_YAW_DEG = 20.0
@@ -450,6 +453,18 @@ def relative_links(xyz_a: np.ndarray, yaw_a: np.ndarray, xyz_b: np.ndarray, yaw_
 def chain_links(xyz: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """(4, n - 1) link geometry from each pose to the next (``relative_links``)."""
     return relative_links(xyz[:-1], yaw[:-1], xyz[1:], yaw[1:])
+
+
+def integrate_links(xyz0: np.ndarray, yaw0: float, links: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses ``(xyz (n, 3), yaw (n,))`` from a start pose and a chain of (4, n - 1) links, the inverse of
+    ``chain_links``: each pose is the one before moved by ``d_xy`` along its yaw plus the link's heading,
+    ``d_z`` up, and turned by the link's facing."""
+    links = np.asarray(links, dtype=np.float64)
+    yaw = float(yaw0) + np.concatenate([[0.0], np.cumsum(links[3])])
+    along = yaw[:-1] + links[2]
+    steps = np.stack([links[0] * np.cos(along), links[0] * np.sin(along), links[1]], axis=1)
+    xyz = np.asarray(xyz0, dtype=np.float64)[None, :] + np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
+    return xyz, yaw
 
 
 def oracle_closures(frames: np.ndarray, gt_xyz: np.ndarray, gt_fwd: np.ndarray, *, gap: int = CLOSURE_GAP_FRAMES,

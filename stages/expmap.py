@@ -16,7 +16,8 @@ Matching, two modes:
   happens.
 
 Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
-pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once; where the template has none, so is
+pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once (of several, the nearest the template
+fitted about as well as it fits this view, ``near_fit``); where the template has none, so is
 an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). A far
 one (only with ``/vt/match``, unless ``cells_far``: cell states alone never close from afar) must be a node
 whose view the template fitted about as well as it fits the view now (``fit_ratio``: ``vt`` reuses a
@@ -176,6 +177,15 @@ class ExpmapParams:
     plausibility's distance and turn (``corr_xy``, ``corr_yaw_deg``), as an accepted closure does: the map
     stands on that node, so the drift a later closure may correct is the odometry's from there. False: only
     accepted far closures restart them."""
+
+    near_fit: bool = True
+    """Of the near nodes of the best template, re-enter the nearest one whose view the template fitted about
+    as well as it fits this one (``fit_ratio``), if there is any; the nearest of all otherwise. A template
+    reused a few frames on, where the view fitted it poorly, holds a second node there, and the map's
+    drift can put that one nearer: carpark-loops seed 2 with ``vo.trans_band`` re-entered one fitted at
+    3.28 while the view fitted the template at 0.33, 2.4 m from the place. Over seeds 1-10 revisit recall
+    rises on most routes (plain corridor seed 4 0.56 -> 0.73) and no map gets worse by more than 0.01 x.
+    False: the nearest of all."""
 
     cells_far: bool = False
     """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
@@ -458,8 +468,8 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
     # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio; 4: fit_ratio; 5:
-    # reentry_anchors, weak_view_ratio (a replay of an older map notes the change)
-    VERSION: ClassVar[int] = 5
+    # reentry_anchors, weak_view_ratio; 6: near_fit (a replay of an older map notes the change)
+    VERSION: ClassVar[int] = 6
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),
@@ -656,8 +666,12 @@ class ExpmapStage:
         if (near & primary).any():
             near &= primary
         if near.any():
-            # The same place in the map as it stands: re-enter the nearest such node.
-            pick = int(np.flatnonzero(near)[np.argmin(dxy[near])])
+            # The same place in the map as it stands: re-enter the nearest such node, of those the template
+            # fitted as it fits this view if any (near_fit: a poorer fit is the template reused nearby).
+            pool = near
+            if ctx.near_fit and (near & primary & fitting).any():
+                pool = near & primary & fitting
+            pick = int(np.flatnonzero(pool)[np.argmin(dxy[pool])])
             self._activate(state, int(cand[pick]))
             if ctx.reentry_anchors and age[pick] >= ctx.min_loop:
                 state.travelled = state.turned = 0.0

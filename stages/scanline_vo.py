@@ -84,6 +84,15 @@ def crop_range(name: str, value: tuple[int, int] | None, extent: int, what: str)
     return value
 
 
+def _check_band(name: str, band: object) -> tuple[float, float]:
+    """``band`` as fractions ``(start, stop)`` of the image height, 0 <= start < stop <= 1."""
+    if (not isinstance(band, (tuple, list)) or len(band) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in band)
+            or not 0.0 <= band[0] < band[1] <= 1.0):
+        raise ValueError(f"{name} must be fractions (start, stop) with 0 <= start < stop <= 1, got {band!r}")
+    return float(band[0]), float(band[1])
+
+
 def _check_size(name: str, value: object) -> tuple[int, int]:
     if not isinstance(value, (tuple, list)) or len(value) != 2:
         raise ValueError(f"{name} must be a (rows, cols) pair, got {value!r}")
@@ -115,6 +124,19 @@ class ScanlineVoParams:
     but in a 3 m corridor the VO loses the floor's and ceiling's lines (``(0.25, 0.75)``: corridor-ring
     seed 1's revisit recall 0.86 -> 0.48), and ``(0.15, 0.85)`` took a false closure on carpark-loops
     seed 2 and left corridor seed 3 recalling 0.28, so neither is the default (README, "What changed")."""
+
+    trans_band: tuple[float, float] | None = None
+    """Rows of a translation sub-image of its own, as fractions of the image height ``(start, stop)``,
+    over the yaw columns; None: translation is ``trans_scale`` x the yaw match's score, NeuroSLAM's
+    rule (it defines ``ODO_IMG_TRANS_*`` ranges and ``PREV_TRANS_V_IMG_X_SUMS`` but never uses them).
+    Set, the translation is ``trans_scale`` x the mean absolute difference of this band's column
+    profiles (resized as the yaw image, mean 1) at the yaw match's offset, so the rotation the yaw rows
+    measured is taken out first. The floor and ceiling stream past in forward motion, and what their
+    texture adds to the score changes from one part of a site to another: on our carpark routes the
+    middle band ``(0.25, 0.75)`` with ``trans_scale`` 20 keeps the units per metre steadier (map / VO over
+    seeds 1-6: carpark 0.42-0.76 -> 0.28-0.55, carpark-loops 0.31-0.52 -> 0.21-0.40), while in 3 m
+    corridors their lines are the steadier signal (the plain corridor 0.27-0.63 -> 0.33-0.68), so it is
+    not the default (README, "What changed in the fourth release")."""
 
     yaw_cols: tuple[int, int] | None = None
     """Columns of the input image used for the yaw/translation sub-image, 0-based half-open,
@@ -159,8 +181,9 @@ class ScanlineVoParams:
     |yaw| is replaced by the previous accepted yaw."""
 
     trans_scale: float = 30.0
-    """Gain from the yaw-match score (mean absolute profile difference, dimensionless) to the
-    translation speed (``ODO_TRANS_V_SCALE``). The result is dimensionless map units per frame."""
+    """Gain from the yaw-match score (mean absolute profile difference, dimensionless; the
+    ``trans_band``'s when set) to the translation speed (``ODO_TRANS_V_SCALE``). The result is
+    dimensionless map units per frame."""
 
     max_trans_v: float = 0.4
     """Largest accepted translation per frame, dimensionless map units (``MAX_TRANS_V_THRESHOLD``);
@@ -210,12 +233,9 @@ class ScanlineVoParams:
                 object.__setattr__(self, name, _check_range(name, getattr(self, name)))
         for name in ("yaw_resize", "height_resize"):
             object.__setattr__(self, name, _check_size(name, getattr(self, name)))
-        band = self.yaw_band
-        if (not isinstance(band, (tuple, list)) or len(band) != 2
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in band)
-                or not 0.0 <= band[0] < band[1] <= 1.0):
-            raise ValueError(f"yaw_band must be fractions (start, stop) with 0 <= start < stop <= 1, got {band!r}")
-        object.__setattr__(self, "yaw_band", (float(band[0]), float(band[1])))
+        object.__setattr__(self, "yaw_band", _check_band("yaw_band", self.yaw_band))
+        if self.trans_band is not None:
+            object.__setattr__(self, "trans_band", _check_band("trans_band", self.trans_band))
 
         for name in (
             "fov_deg",
@@ -420,6 +440,16 @@ def _select(plan: _ComparePlan, cur: np.ndarray, prev: np.ndarray, tie_break: st
     return int(plan.offsets[best_i]), best_score
 
 
+def _score_at(cur: np.ndarray, prev: np.ndarray, offset: int) -> float:
+    """``compare_segments``'s score of one offset: the mean absolute difference over the overlap,
+    summed left to right in the profiles' dtype."""
+    length = cur.shape[0]
+    k = abs(offset)
+    d = np.abs(cur[k:] - prev[: length - k]) if offset >= 0 else np.abs(cur[: length - k] - prev[k:])
+    dtype = cur.dtype.type
+    return float(dtype(np.add.accumulate(d)[-1] / dtype(length - k)))
+
+
 def compare_segments(
     cur: np.ndarray, prev: np.ndarray, max_shift: int, tie_break: str = "first"
 ) -> tuple[int, float]:
@@ -525,6 +555,12 @@ class ScanlineVoKernels:
     same_crop: bool
     """True when the yaw and height crops are the same region, so the float conversion is shared."""
 
+    trans_rows: tuple[int, int] | None
+    """The rows of ``params.trans_band`` for this image size; None: translation from the yaw match."""
+
+    trans_row_weights: np.ndarray | None
+    """``1^T R_r`` for the translation crop (``trans_rows`` x the yaw columns), as ``yaw_row_weights``."""
+
     yaw_plan: _ComparePlan
     """Precomputed compare_segments layout for the column profile."""
 
@@ -542,6 +578,10 @@ class ScanlineVoState:
     prev_row_profile: np.ndarray
     """Previous mean-normalised row profile, shape (height_resize[0],); zeros before frame 0."""
 
+    prev_trans_profile: np.ndarray | None
+    """Previous mean-normalised column profile of the translation band, shape (yaw_resize[1],); zeros
+    before frame 0; None without ``trans_band``."""
+
     prev_yaw_deg: float
     """Last accepted yaw change, degrees per frame."""
 
@@ -557,7 +597,8 @@ class ScanlineVoResult:
     """One frame's VO output and match diagnostics."""
 
     trans_v: float
-    """Translation this frame, dimensionless map units (30 x yaw-match score, or held)."""
+    """Translation this frame, dimensionless map units (``trans_scale`` x the yaw match's score, or the
+    ``trans_band``'s; or held)."""
 
     yaw_rot_v_rad: float
     """Yaw change this frame, radians (positive offset = content moved to higher columns)."""
@@ -609,16 +650,20 @@ def _equal_angle_matrix(n: int, fov_deg: float) -> np.ndarray:
     return out
 
 
+def _band_rows(name: str, band: tuple[float, float], rows: int) -> tuple[int, int]:
+    """The rows ``band`` (fractions of the height) covers in a ``rows``-row image."""
+    out = (round(band[0] * rows), round(band[1] * rows))
+    if out[1] <= out[0]:
+        raise ValueError(f"{name}={band} leaves no row of a {rows}-row image")
+    return out
+
+
 def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> ScanlineVoKernels:
     """Precompute the profile kernels for images of ``image_shape`` = (rows, cols)."""
     if len(image_shape) != 2:
         raise ValueError(f"image_shape must be (rows, cols), got {image_shape!r}")
     rows, cols = (int(v) for v in image_shape)
-    yaw_rows = params.yaw_rows
-    if yaw_rows is None:
-        yaw_rows = (round(params.yaw_band[0] * rows), round(params.yaw_band[1] * rows))
-        if yaw_rows[1] <= yaw_rows[0]:
-            raise ValueError(f"yaw_band={params.yaw_band} leaves no row of a {rows}-row image")
+    yaw_rows = params.yaw_rows if params.yaw_rows is not None else _band_rows("yaw_band", params.yaw_band, rows)
     yr0, yr1 = yaw_rows = crop_range("yaw_rows", yaw_rows, rows, "height")
     yc0, yc1 = yaw_cols = crop_range("yaw_cols", params.yaw_cols, cols, "width")
     hr0, hr1 = height_rows = crop_range("height_rows", params.height_rows, rows, "height")
@@ -639,6 +684,10 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
     if params.equal_angle:
         yaw_c = _equal_angle_matrix(params.yaw_resize[1], params.fov_deg) @ yaw_c
     yaw_idx, yaw_w = _band(yaw_c)
+    trans_rows = trans_w = None
+    if params.trans_band is not None:
+        trans_rows = _band_rows("trans_band", params.trans_band, rows)
+        trans_w = _frozen(resize_matrix(trans_rows[1] - trans_rows[0], params.yaw_resize[0]).sum(axis=0))
     h_idx, h_w = _band(h_r)
     return ScanlineVoKernels(
         params=params,
@@ -654,6 +703,8 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
         height_rows=height_rows,
         height_cols=height_cols,
         same_crop=(yaw_rows, yaw_cols) == (height_rows, height_cols),
+        trans_rows=trans_rows,
+        trans_row_weights=trans_w,
         yaw_plan=_compare_plan(params.yaw_resize[1], params.shift_match_hori, params.precision),
         height_plan=_compare_plan(params.height_resize[0], params.shift_match_vert, params.precision),
     )
@@ -667,6 +718,7 @@ def init_state(kernels: ScanlineVoKernels) -> ScanlineVoState:
     return ScanlineVoState(
         prev_col_profile=np.zeros(p.yaw_resize[1], dtype=dtype),
         prev_row_profile=np.zeros(p.height_resize[0], dtype=dtype),
+        prev_trans_profile=None if kernels.trans_rows is None else np.zeros(p.yaw_resize[1], dtype=dtype),
         prev_yaw_deg=0.0,
         prev_trans_v=p.init_trans_v,
         prev_height_v=0.0,
@@ -676,6 +728,13 @@ def init_state(kernels: ScanlineVoKernels) -> ScanlineVoState:
 def column_profile(kernels: ScanlineVoKernels, crop: np.ndarray) -> np.ndarray:
     """Raw (unnormalised) column sums of the resized yaw image, from the float64 yaw crop."""
     v = kernels.yaw_row_weights @ crop
+    return np.vecdot(kernels.yaw_col_weights, v.take(kernels.yaw_col_index))
+
+
+def trans_profile(kernels: ScanlineVoKernels, crop: np.ndarray) -> np.ndarray:
+    """Raw column sums of the resized translation image (``trans_band``), from its float64 crop."""
+    assert kernels.trans_row_weights is not None
+    v = kernels.trans_row_weights @ crop
     return np.vecdot(kernels.yaw_col_weights, v.take(kernels.yaw_col_index))
 
 
@@ -758,8 +817,20 @@ def step(
         yaw_deg = state.prev_yaw_deg
 
     # Spec, Translation: 30 x the yaw match score; the first frame (zero previous profile) gives
-    # about 30 and is rejected in favour of init_trans_v.
-    trans_v = _scaled(p.trans_scale, yaw_score, p.precision)
+    # about 30 and is rejected in favour of init_trans_v. With a band of its own, that band's score at
+    # the yaw's offset (the same first-frame rule holds: its previous profile is zero too).
+    trans_prof = None
+    trans_score = yaw_score
+    if kernels.trans_rows is not None:
+        assert state.prev_trans_profile is not None
+        (tr0, tr1), (yc0, yc1) = kernels.trans_rows, kernels.yaw_cols
+        with np.errstate(invalid="ignore", divide="ignore"):  # a blank band: handled just below
+            trans_prof = _normalise(trans_profile(kernels, _pixels(image[tr0:tr1, yc0:yc1], p.precision)),
+                                    p.precision)
+            trans_score = _score_at(trans_prof, state.prev_trans_profile, yaw_offset)
+        if not math.isfinite(trans_score):  # a blank band: rejected, as a NaN never wins the yaw match
+            trans_score = _INITIAL_MIN_SCORE
+    trans_v = _scaled(p.trans_scale, trans_score, p.precision)
     trans_accepted = not trans_v > p.max_trans_v
     if not trans_accepted:
         trans_v = state.prev_trans_v
@@ -800,6 +871,7 @@ def step(
     new_state = ScanlineVoState(
         prev_col_profile=col,
         prev_row_profile=row,
+        prev_trans_profile=trans_prof,
         prev_yaw_deg=yaw_deg,
         prev_trans_v=trans_v,
         prev_height_v=height_v,

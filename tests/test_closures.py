@@ -562,6 +562,37 @@ def test_re_entering_the_first_lap_narrows_the_gate_for_a_repeated_segment() -> 
     assert loose.accepted >= 1 and any(d > 6.0 for _a, _b, d in _long_links(loose, truth))  # type: ignore[attr-defined]
 
 
+def _reused_template_nearby() -> list[FrameInputs]:
+    """The square of ``_ring_walk`` driven 1.6 times from mid-side, a template every two frames of the lap and
+    an exact VO, except that on the first lap's third side the view at frame 122 matched the template made
+    at frame 120 (fitting it at 3.0) instead of making its own, so that template holds two nodes 0.8 units
+    apart; on the second lap the view at frame 381 (the place of frame 121) fits it at 1.0 and the VO reads
+    that frame 0.05 units long, so the poorly fitting node made at 122 is the nearer (0.35 against 0.45)."""
+    frames, seen = [], set()
+    for i, dv, dyaw, _where, _within, pose in _ring_walk((10.0, 20.0, 20.0, 20.0, 20.0, 20.0, 20.0)):
+        t, score = 1 + (i % 260) // 2, 0.0
+        if i == 122:
+            t, score = 61, 3.0
+        elif i == 381:
+            score, dv = 1.0, dv + 0.05
+        vt = VtMatch(i, i, template_id=t, created=t not in seen, score=0.0 if t not in seen else score)
+        seen.add(t)
+        frames.append(_ring_inputs(i, pose, dv, dyaw, vt))
+    return frames
+
+
+def test_near_re_entry_prefers_the_node_the_template_fits() -> None:
+    """Where a template holds two near nodes of an earlier visit, the map re-enters the one whose view the
+    template fitted as well as it fits this view (``near_fit``), not the nearer one it fitted poorly
+    (carpark-loops seed 2 with ``vo.trans_band``: the map re-entered a node 2.4 m from its place, one the
+    template had fitted at 3.28 while the view fitted it at 0.33)."""
+    frames = _reused_template_nearby()
+    for near_fit, made in ((True, 120), (False, 122)):
+        state, traj = _run(frames, near_fit=near_fit)
+        node = int(np.asarray(traj.node_id)[381])
+        assert int(state.graph.frame[node]) == made, (near_fit, int(state.graph.frame[node]))  # type: ignore[attr-defined]
+
+
 def test_climbing_links_take_the_yaw_correction() -> None:
     """A square loop whose second side climbs 4 units and fourth side descends them again, the VO's yaw
     biased by 0.1 rad on each climbing side only. Closed at its start, the solve with yaw noise from

@@ -556,6 +556,15 @@ def test_chain_links_place_the_poses_back() -> None:
         assert abs(eg.wrap_angle(float(pose[3] - yaw[k + 1]))) < 1e-9
 
 
+def test_integrate_links_inverts_chain_links() -> None:
+    rng = np.random.default_rng(5)
+    xyz = np.cumsum(rng.normal(0, 1, (40, 3)), axis=0)
+    yaw = np.cumsum(rng.normal(0, 0.8, 40))
+    got_xyz, got_yaw = ev.integrate_links(xyz[0], yaw[0], ev.chain_links(xyz, yaw))
+    np.testing.assert_allclose(got_xyz, xyz, atol=1e-9)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got_yaw - yaw))), 0.0, atol=1e-9)
+
+
 def test_oracle_closes_every_revisit_onto_its_first_visit() -> None:
     frames, xyz, quat = _two_laps()
     later, earlier = ev.oracle_closures(frames, xyz, ev.forward_axes(quat))
@@ -570,14 +579,16 @@ def test_oracle_closes_every_revisit_onto_its_first_visit() -> None:
     assert (later.tolist(), earlier.tolist()) == ([99], [0])
 
 
-def _oracle_run(path: Path, turn_gain: float) -> Path:
+def _oracle_run(path: Path, turn_gain: float, stretch: float = 1.0) -> Path:
     """Two laps of the circle as ground truth; the VO at half scale turning ``turn_gain`` times the truth
-    (so its laps drift apart); the map is the VO."""
+    (so its laps drift apart) and reading the steps of each lap's second quarter ``stretch`` times long;
+    the map is the VO."""
     frames, xyz, quat = _two_laps()
     yaw = turn_gain * 2 * math.pi * frames / LAP
     chord = np.linalg.norm(xyz[1] - xyz[0])  # each step is a chord, along the mean of its two headings
     mid = 0.5 * (yaw[:-1] + yaw[1:])
     steps = 0.5 * chord * np.column_stack([np.cos(mid), np.sin(mid), np.zeros(len(mid))])
+    steps[(frames[1:] % LAP >= LAP // 4) & (frames[1:] % LAP < LAP // 2)] *= stretch
     vo = np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
     times = T0 + DT * frames
     with RecordingWriter(path, force=True) as out:
@@ -612,6 +623,17 @@ def test_eval_oracle_solves_the_vo_with_ground_truth_closures(tmp_path: Path) ->
     o = m["oracle"]
     assert o["vo_rmse_m"] == pytest.approx(vo["rmse_m"]) and o["map_rmse_m"] == pytest.approx(m["rmse_m"])
     assert vo["rmse_m"] > 1.0 and o["rmse_m"] < 0.25 * vo["rmse_m"]
+    # Its lengths are right, so the variant with the ground truth's lengths changes little.
+    assert o["gt_length_rmse_m"] == pytest.approx(o["rmse_m"], rel=0.25)
+    code, stdout, stderr = _cli("eval", _oracle_run(tmp_path / "long.mcap", 1.0, 1.4), "--oracle", "--json", js,
+                                "--force")
+    assert code == 0, stderr
+    o = [r for r in json.loads(js.read_text()) if r["trajectory"] == "expmap"][0]["oracle"]
+    # Turning right but reading a quarter of each lap 40 % long, the closures cannot make that quarter
+    # short again: the ground truth's lengths make the oracle exact, its turns change nothing.
+    assert o["rmse_m"] > 0.2 and o["gt_length_rmse_m"] < 1e-6
+    assert o["gt_turn_rmse_m"] == pytest.approx(o["rmse_m"], rel=1e-6)
+    assert "with the ground truth's link lengths" in stdout
     # Without the flag nothing is solved; without revisits the oracle is the VO itself.
     code, stdout, _e = _cli("eval", tmp_path / "short.mcap")
     assert code == 0 and "oracle short" not in stdout

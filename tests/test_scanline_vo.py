@@ -694,3 +694,72 @@ def test_equal_angle_reads_kitti07_turns_at_their_true_size() -> None:
     assert turning.sum() > 50
     assert abs(gains[True] - 1.0) < 0.04 and gains[False] < 0.95, gains
     assert errors[True] < 0.85 * errors[False], errors
+
+
+def _slow_band_score(img: np.ndarray, prev: np.ndarray, rows: tuple[int, int], offset: int) -> float:
+    """The translation band's score from its definition: each frame's band rows resized with MATLAB's
+    imresize to the yaw image's size, summed over rows, divided by its mean, then the mean absolute
+    difference at ``offset`` (cur[k:] against prev[:L-k]), in float64."""
+    def profile(x: np.ndarray) -> np.ndarray:
+        col = _slow_imresize(x[rows[0]:rows[1]].astype(np.float64), (130, 240)).sum(axis=0)
+        return col / col.mean()
+    cur, old = profile(img), profile(prev)
+    k = abs(offset)
+    d = cur[k:] - old[: 240 - k] if offset >= 0 else cur[: 240 - k] - old[k:]
+    return float(np.abs(d).mean())
+
+
+def test_translation_from_a_band_of_its_own_ignores_texture_streaming_outside_it() -> None:
+    # A scene whose middle rows turn by 3 columns of the resized image between two frames while the rows
+    # above and below (a floor and ceiling streaming past) are redrawn: NeuroSLAM's translation, from the
+    # whole yaw image, reads the redrawn rows as motion; the band's reads only the middle rows' change
+    # after the rotation the yaw rows measured is taken out.
+    rng = np.random.default_rng(4)
+    # Pillars and walls: every row of a column alike, so a turn shifts the column profile exactly.
+    wide = np.repeat(cv2.GaussianBlur(rng.uniform(0, 255, size=(1, 600)), (0, 0), 4.0), 270, axis=0)
+    first = wide[:, 60:540].copy()
+    second = wide[:, 54:534].copy()  # 6 input columns = 3 resized columns of turn
+    for img in (first, second):
+        img[:68] = cv2.GaussianBlur(rng.uniform(0, 255, size=(68, 480)), (0, 0), 2.0)
+        img[202:] = cv2.GaussianBlur(rng.uniform(0, 255, size=(68, 480)), (0, 0), 2.0)
+    frames = [np.clip(f, 0, 255).astype(np.uint8) for f in (first, second)]
+    p64 = dict(precision="float64", max_trans_v=1e9)
+    whole = build_kernels(ScanlineVoParams(**p64), (270, 480))
+    band = build_kernels(ScanlineVoParams(trans_band=(0.25, 0.75), **p64), (270, 480))
+    assert band.trans_rows == (68, 202) and whole.trans_rows is None
+    out = {}
+    for name, k in (("whole", whole), ("band", band)):
+        state = init_state(k)
+        for i, img in enumerate(frames):
+            state, r = step(k, state, img, i)
+        out[name] = r
+    # The rotation comes from the whole image's rows in both, so yaw and height are the same.
+    assert out["band"].yaw_offset == out["whole"].yaw_offset
+    assert (out["band"].yaw_rot_v_rad, out["band"].height_v) == (out["whole"].yaw_rot_v_rad, out["whole"].height_v)
+    expected = _slow_band_score(frames[1], frames[0], (68, 202), out["band"].yaw_offset)
+    assert out["band"].trans_v == pytest.approx(30.0 * expected, rel=1e-9)
+    # The yaw match's score carries the redrawn floor and ceiling: several times the band's.
+    assert out["whole"].trans_v == pytest.approx(30.0 * out["whole"].yaw_score, rel=1e-12)
+    assert out["band"].yaw_offset == 3
+    assert out["whole"].trans_v > 5.0 * out["band"].trans_v
+    # The band's first frame is matched against a zero profile and rejected, as the yaw image's is.
+    k = build_kernels(ScanlineVoParams(trans_band=(0.25, 0.75)), (270, 480))
+    _, first_result = step(k, init_state(k), frames[0], 0)
+    assert not first_result.trans_accepted and first_result.trans_v == pytest.approx(0.025)
+
+
+def test_trans_band_is_checked_and_scales_with_the_frame() -> None:
+    assert build_kernels(ScanlineVoParams(trans_band=(0.25, 0.75)), (360, 640)).trans_rows == (90, 270)
+    for bad in ((0.5, 0.5), (-0.1, 0.5), (0.2, 1.1), (0.3,), "middle"):
+        with pytest.raises(ValueError, match="trans_band"):
+            ScanlineVoParams(trans_band=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="trans_band"):
+        build_kernels(ScanlineVoParams(trans_band=(0.5, 0.6)), (4, 8))
+    # A blank band (zero mean) gives no finite score: rejected, the previous translation held.
+    k = build_kernels(ScanlineVoParams(trans_band=(0.0, 0.5)), (270, 480))
+    img = np.zeros((270, 480), np.uint8)
+    img[135:] = 200
+    state = init_state(k)
+    for i in range(3):
+        state, r = step(k, state, img, i)
+    assert not r.trans_accepted and r.trans_v == pytest.approx(0.025)

@@ -38,6 +38,10 @@ class Oracle:
     """The run's map at the same frames, metres."""
     vo_rmse_m: float
     """The run's VO at the same frames, metres."""
+    gt_length_rmse_m: float
+    """The oracle with every link's length from the ground truth (the VO's turns kept), metres."""
+    gt_turn_rmse_m: float
+    """The oracle with every link's turn from the ground truth (the VO's lengths kept), metres."""
 
 
 @dataclass(frozen=True)
@@ -182,15 +186,27 @@ def _oracle(rec: Any, gt: Any, vo: Any, expmap: Any, gap: int, align: str) -> Or
         raise PipelineError(f"{rec.path}: --oracle: {exc}") from None
     seen = ev.relative_links(g.xyz[later], gyaw[later], g.xyz[earlier], gyaw[earlier])
     seen[:2] *= units
-    geom = np.concatenate([ev.chain_links(v.xyz, yaw), seen], axis=1)
     link_from = np.concatenate([np.arange(n - 1), later])
     link_to = np.concatenate([np.arange(1, n), earlier])
     closure = np.arange(n - 1 + k) >= n - 1
-    pose, _w, _it = pg.optimise(np.vstack([v.xyz.T, yaw]), link_from, link_to, geom, closure, params.noise(),
-                                iterations=max(params.final_iterations, 50))
+    chain = ev.chain_links(v.xyz, yaw)
+    truth = ev.chain_links(g.xyz, gyaw)
+    truth[:2] *= units
+
+    def solve(row: int | None) -> float:
+        links = chain.copy()
+        if row is not None:
+            links[row] = truth[row]
+        start = ev.integrate_links(v.xyz[0], yaw[0], links) if row is not None else (v.xyz, yaw)
+        pose, _w, _it = pg.optimise(np.vstack([start[0].T, start[1]]), link_from, link_to,
+                                    np.concatenate([links, seen], axis=1), closure, params.noise(),
+                                    iterations=max(params.final_iterations, 50))
+        return ev.aligned_rmse(pose[:3].T, g.xyz, align)
+
     try:
-        return Oracle(nodes=n, closures=k, rmse_m=ev.aligned_rmse(pose[:3].T, g.xyz, align),
-                      map_rmse_m=ev.aligned_rmse(m.xyz, g.xyz, align), vo_rmse_m=ev.aligned_rmse(v.xyz, g.xyz, align))
+        return Oracle(nodes=n, closures=k, rmse_m=solve(None), map_rmse_m=ev.aligned_rmse(m.xyz, g.xyz, align),
+                      vo_rmse_m=ev.aligned_rmse(v.xyz, g.xyz, align), gt_length_rmse_m=solve(0),
+                      gt_turn_rmse_m=solve(3))
     except ValueError as exc:
         raise PipelineError(f"{rec.path}: --oracle: {exc}") from None
 
@@ -407,7 +423,8 @@ def _print_oracles(rows: list[Row]) -> None:
         ratio = o.rmse_m / o.vo_rmse_m if o.vo_rmse_m > 0 else math.nan
         click.echo(f"oracle {r.run}: the VO with {o.closures} ground-truth closures over {o.nodes} frames: "
                    f"RMSE {o.rmse_m:.3f} m ({ratio:.2f} x the VO's {o.vo_rmse_m:.3f} m there); the map "
-                   f"{o.map_rmse_m:.3f} m")
+                   f"{o.map_rmse_m:.3f} m; with the ground truth's link lengths {o.gt_length_rmse_m:.3f} m, "
+                   f"with its turns {o.gt_turn_rmse_m:.3f} m")
 
 
 def _export(folder: Path | None, exports: list[tuple[str, Any]], force: bool,
