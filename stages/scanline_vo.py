@@ -823,10 +823,12 @@ def step(
     trans_score = yaw_score
     if kernels.trans_rows is not None:
         assert state.prev_trans_profile is not None
-        (tr0, tr1), (yc0, yc1) = kernels.trans_rows, kernels.yaw_cols
+        tr0, tr1 = kernels.trans_rows
+        # The band's pixels are the yaw crop's rows when it lies within them (the whole frame by default).
+        trans_x = (yaw_x[tr0 - yr0 : tr1 - yr0] if yr0 <= tr0 and tr1 <= yr1
+                   else _pixels(image[tr0:tr1, yc0:yc1], p.precision))
         with np.errstate(invalid="ignore", divide="ignore"):  # a blank band: handled just below
-            trans_prof = _normalise(trans_profile(kernels, _pixels(image[tr0:tr1, yc0:yc1], p.precision)),
-                                    p.precision)
+            trans_prof = _normalise(trans_profile(kernels, trans_x), p.precision)
             trans_score = _score_at(trans_prof, state.prev_trans_profile, yaw_offset)
         if not math.isfinite(trans_score):  # a blank band: rejected, as a NaN never wins the yaw match
             trans_score = _INITIAL_MIN_SCORE

@@ -742,6 +742,13 @@ def test_translation_from_a_band_of_its_own_ignores_texture_streaming_outside_it
     assert out["whole"].trans_v == pytest.approx(30.0 * out["whole"].yaw_score, rel=1e-12)
     assert out["band"].yaw_offset == 3
     assert out["whole"].trans_v > 5.0 * out["band"].trans_v
+    # A band reaching outside the yaw rows reads its own pixels.
+    apart = build_kernels(ScanlineVoParams(yaw_band=(0.5, 1.0), trans_band=(0.25, 0.75), **p64), (270, 480))
+    state = init_state(apart)
+    for i, img in enumerate(frames):
+        state, r = step(apart, state, img, i)
+    expected = _slow_band_score(frames[1], frames[0], (68, 202), r.yaw_offset)
+    assert r.trans_v == pytest.approx(30.0 * expected, rel=1e-9)
     # The band's first frame is matched against a zero profile and rejected, as the yaw image's is.
     k = build_kernels(ScanlineVoParams(trans_band=(0.25, 0.75)), (270, 480))
     _, first_result = step(k, init_state(k), frames[0], 0)
