@@ -668,9 +668,9 @@ class ExpmapStage:
         if near.any():
             # The same place in the map as it stands: re-enter the nearest such node, of those the template
             # fitted as it fits this view if any (near_fit: a poorer fit is the template reused nearby).
-            pool = near
-            if ctx.near_fit and (near & primary & fitting).any():
-                pool = near & primary & fitting
+            pool = near & primary & fitting if ctx.near_fit else near
+            if not pool.any():
+                pool = near
             pick = int(np.flatnonzero(pool)[np.argmin(dxy[pool])])
             self._activate(state, int(cand[pick]))
             if ctx.reentry_anchors and age[pick] >= ctx.min_loop:

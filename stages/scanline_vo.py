@@ -725,17 +725,20 @@ def init_state(kernels: ScanlineVoKernels) -> ScanlineVoState:
     )
 
 
+def _column_sums(kernels: ScanlineVoKernels, row_weights: np.ndarray, crop: np.ndarray) -> np.ndarray:
+    v = row_weights @ crop
+    return np.vecdot(kernels.yaw_col_weights, v.take(kernels.yaw_col_index))
+
+
 def column_profile(kernels: ScanlineVoKernels, crop: np.ndarray) -> np.ndarray:
     """Raw (unnormalised) column sums of the resized yaw image, from the float64 yaw crop."""
-    v = kernels.yaw_row_weights @ crop
-    return np.vecdot(kernels.yaw_col_weights, v.take(kernels.yaw_col_index))
+    return _column_sums(kernels, kernels.yaw_row_weights, crop)
 
 
 def trans_profile(kernels: ScanlineVoKernels, crop: np.ndarray) -> np.ndarray:
     """Raw column sums of the resized translation image (``trans_band``), from its float64 crop."""
     assert kernels.trans_row_weights is not None
-    v = kernels.trans_row_weights @ crop
-    return np.vecdot(kernels.yaw_col_weights, v.take(kernels.yaw_col_index))
+    return _column_sums(kernels, kernels.trans_row_weights, crop)
 
 
 def row_profile(kernels: ScanlineVoKernels, crop: np.ndarray, yaw_offset: int) -> np.ndarray:
