@@ -427,10 +427,30 @@ def score_closures(node_frame: np.ndarray, link_from: np.ndarray, link_to: np.nd
 #    it, and a revisit keeps its own odometry, where a map that re-enters the first visit's nodes drops it.
 #    Two variants tell what of the VO limits it: the same solve with each link's length (``d_xy``) taken
 #    from the ground truth (in VO units), the VO's turns kept, and with each link's turn (``facing``)
-#    from the ground truth, the VO's lengths kept.
+#    from the ground truth, the VO's lengths kept. Three more take the ground truth's length on one class
+#    of link only (``link_classes``): links that climb or descend (a ramp, grade above ``CLIMB_GRADE``),
+#    links that turn (more than ``TURN_DEG_PER_M`` per metre, or ``TURN_MIN_DEG`` on the spot), and the
+#    level straight rest, so they say where along the route the VO's lengths cost the map.
 
 ORACLE_DIST_M = 1.0
 ORACLE_YAW_DEG = 20.0
+CLIMB_GRADE = 0.02
+TURN_DEG_PER_M = 5.0
+TURN_MIN_DEG = 0.05
+LINK_CLASSES = ("climbing", "turning", "level_straight")
+
+
+def link_classes(xyz: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Definition 8's class of each link between consecutive ground-truth poses, (n - 1,) indices into
+    ``LINK_CLASSES``: climbing where ``|dz| > CLIMB_GRADE`` x the horizontal step, else turning where the
+    heading changes by more than ``TURN_DEG_PER_M`` degrees per metre of step and ``TURN_MIN_DEG``, else
+    level straight. Per metre, not per frame, so the classes do not depend on the frame rate."""
+    d = np.diff(np.asarray(xyz, dtype=np.float64), axis=0)
+    step = np.hypot(d[:, 0], d[:, 1])
+    turn = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(np.asarray(yaw, dtype=np.float64))))))
+    climbing = np.abs(d[:, 2]) > CLIMB_GRADE * step
+    turning = (turn > TURN_DEG_PER_M * step) & (turn > TURN_MIN_DEG)
+    return np.where(climbing, 0, np.where(turning, 1, 2)).astype(np.int64)
 
 
 def yaw_of(quat_xyzw: np.ndarray) -> np.ndarray:

@@ -556,6 +556,21 @@ def test_chain_links_place_the_poses_back() -> None:
         assert abs(eg.wrap_angle(float(pose[3] - yaw[k + 1]))) < 1e-9
 
 
+def test_link_classes_split_climbs_turns_and_level_straights() -> None:
+    # 1 m steps east, then a 3 % ramp, then a 90 degree turn over 5 steps (18 degrees per metre), a spin
+    # on the spot, a stop, and a 1 % grade (level: under CLIMB_GRADE) with a 2 degree drift over 1 m.
+    steps = [(1.0, 0.0, 0.0, 0.0)] * 3 + [(1.0, 0.0, 0.03, 0.0)] * 2 + [(1.0, 0.0, 0.0, 18.0)] * 5
+    steps += [(0.0, 0.0, 0.0, 30.0), (0.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.01, 2.0)]
+    xyz, yaw = [np.zeros(3)], [0.0]
+    for dx, dy, dz, turn in steps:
+        c, s = math.cos(yaw[-1]), math.sin(yaw[-1])
+        xyz.append(xyz[-1] + np.array([c * dx - s * dy, s * dx + c * dy, dz]))
+        yaw.append(yaw[-1] + math.radians(turn))
+    got = ev.link_classes(np.array(xyz), np.array(yaw))
+    names = [ev.LINK_CLASSES[c] for c in got]
+    assert names == ["level_straight"] * 3 + ["climbing"] * 2 + ["turning"] * 6 + ["level_straight"] * 2
+
+
 def test_integrate_links_inverts_chain_links() -> None:
     rng = np.random.default_rng(5)
     xyz = np.cumsum(rng.normal(0, 1, (40, 3)), axis=0)
@@ -634,6 +649,14 @@ def test_eval_oracle_solves_the_vo_with_ground_truth_closures(tmp_path: Path) ->
     assert o["rmse_m"] > 0.2 and o["gt_length_rmse_m"] < 1e-6
     assert o["gt_turn_rmse_m"] == pytest.approx(o["rmse_m"], rel=1e-6)
     assert "with the ground truth's link lengths" in stdout
+    # Every link of the circle turns (7.2 degrees per 1 m step), so the turning class alone is exact, and
+    # the classes with no link leave the oracle as it is.
+    by = o["gt_length_by_class"]
+    assert set(by) == {"climbing", "turning", "level_straight"}
+    assert by["turning"]["share"] == 1.0 and by["turning"]["rmse_m"] < 1e-6
+    for name in ("climbing", "level_straight"):
+        assert by[name]["share"] == 0.0 and by[name]["rmse_m"] == pytest.approx(o["rmse_m"], rel=1e-6)
+    assert "turning (100% of links) 0.000 m" in stdout
     # Without the flag nothing is solved; without revisits the oracle is the VO itself.
     code, stdout, _e = _cli("eval", tmp_path / "short.mcap")
     assert code == 0 and "oracle short" not in stdout

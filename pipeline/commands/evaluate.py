@@ -42,6 +42,10 @@ class Oracle:
     """The oracle with every link's length from the ground truth (the VO's turns kept), metres."""
     gt_turn_rmse_m: float
     """The oracle with every link's turn from the ground truth (the VO's lengths kept), metres."""
+    gt_length_by_class: dict[str, dict[str, float]]
+    """The oracle with the ground truth's lengths on one class of link only (``pipeline.evaluate``,
+    definition 8: ``climbing``, ``turning``, ``level_straight``): per class its ``share`` of the links
+    and ``rmse_m``, metres."""
 
 
 @dataclass(frozen=True)
@@ -193,10 +197,12 @@ def _oracle(rec: Any, gt: Any, vo: Any, expmap: Any, gap: int, align: str) -> Or
     truth = ev.chain_links(g.xyz, gyaw)
     truth[:2] *= units
 
-    def solve(row: int | None) -> float:
+    classes = ev.link_classes(g.xyz, gyaw)
+
+    def solve(row: int | None, where: np.ndarray | None = None) -> float:
         links = chain.copy()
         if row is not None:
-            links[row] = truth[row]
+            links[row] = truth[row] if where is None else np.where(where, truth[row], chain[row])
         start = ev.integrate_links(v.xyz[0], yaw[0], links) if row is not None else (v.xyz, yaw)
         pose, _w, _it = pg.optimise(np.vstack([start[0].T, start[1]]), link_from, link_to,
                                     np.concatenate([links, seen], axis=1), closure, params.noise(),
@@ -206,7 +212,10 @@ def _oracle(rec: Any, gt: Any, vo: Any, expmap: Any, gap: int, align: str) -> Or
     try:
         return Oracle(nodes=n, closures=k, rmse_m=solve(None), map_rmse_m=ev.aligned_rmse(m.xyz, g.xyz, align),
                       vo_rmse_m=ev.aligned_rmse(v.xyz, g.xyz, align), gt_length_rmse_m=solve(0),
-                      gt_turn_rmse_m=solve(3))
+                      gt_turn_rmse_m=solve(3),
+                      gt_length_by_class={name: {"share": float(np.mean(classes == c)),
+                                                 "rmse_m": solve(0, classes == c)}
+                                          for c, name in enumerate(ev.LINK_CLASSES)})
     except ValueError as exc:
         raise PipelineError(f"{rec.path}: --oracle: {exc}") from None
 
@@ -425,6 +434,9 @@ def _print_oracles(rows: list[Row]) -> None:
                    f"RMSE {o.rmse_m:.3f} m ({ratio:.2f} x the VO's {o.vo_rmse_m:.3f} m there); the map "
                    f"{o.map_rmse_m:.3f} m; with the ground truth's link lengths {o.gt_length_rmse_m:.3f} m, "
                    f"with its turns {o.gt_turn_rmse_m:.3f} m")
+        by_class = ", ".join(f"{name.replace('_', ' ')} ({c['share']:.0%} of links) {c['rmse_m']:.3f} m"
+                             for name, c in o.gt_length_by_class.items())
+        click.echo(f"  with the ground truth's lengths on one class of link only: {by_class}")
 
 
 def _export(folder: Path | None, exports: list[tuple[str, Any]], force: bool,
