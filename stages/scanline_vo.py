@@ -23,6 +23,10 @@ Exactness. ``compare_segments`` is evaluated for all shifts at once but returns 
 the sequential loop returns (see the comment above ``_ComparePlan``). The profiles equal those of
 the full ``imresize`` to a few 1e-15; they differ from it only by summation order.
 
+Translation. By default (``trans_source="ground"``) it is the floor's step, from ``stages.ground_plane``
+(NeuroSLAM's score-times-gain stands in where the floor cannot be believed); ``"profile"`` is NeuroSLAM's
+rule alone, and the only one the exactness above speaks of.
+
 No file I/O, no framework imports.
 """
 
@@ -36,6 +40,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from stages import ground_plane as gp
 from stages.imresize import resize_matrix
 
 __all__ = [
@@ -55,6 +60,7 @@ __all__ = [
 # Spec, compare_segments: "The search starts from 1e6".
 _INITIAL_MIN_SCORE = 1e6
 _TIE_BREAKS = ("first", "last")
+_TRANS_SOURCES = ("profile", "ground")
 _PRECISIONS = {"float32": np.dtype(np.float32), "float64": np.dtype(np.float64)}
 
 
@@ -137,6 +143,21 @@ class ScanlineVoParams:
     seeds 1-6: carpark 0.42-0.76 -> 0.28-0.55, carpark-loops 0.31-0.52 -> 0.21-0.40), while in 3 m
     corridors their lines are the steadier signal (the plain corridor 0.27-0.63 -> 0.33-0.68), so it is
     not the default (README, "What changed in the fourth release")."""
+
+    trans_source: str = "ground"
+    """Where the translation comes from: ``"ground"``, the floor's motion below the horizon, in eye
+    heights x ``ground.scale`` (``stages.ground_plane``: a level pinhole of ``fov_deg`` over the yaw
+    columns with its principal point at the image centre and square pixels), falling back to NeuroSLAM's
+    rule where the floor is not seen; ``"profile"``, NeuroSLAM's rule alone (``trans_scale`` x the yaw
+    match's score, or the ``trans_band``'s), as the paper and the Python port run it
+    (``--preset neuroslam-qut`` sets it). NeuroSLAM's units per metre follow the scene's depth (on our
+    carpark routes 0.66 on the straights, 1.2 in the turns, 17 % apart between two decks); the floor's do
+    not (README, "What changed in the fifth release"). For a camera that is not carried level over a
+    floor (hand-held, as tum_fr1_rpy), use ``"profile"``."""
+
+    ground: gp.GroundPlaneParams = gp.GroundPlaneParams()
+    """The floor's top view and the rules for believing its step, used when ``trans_source`` is
+    ``"ground"``."""
 
     yaw_cols: tuple[int, int] | None = None
     """Columns of the input image used for the yaw/translation sub-image, 0-based half-open,
@@ -291,6 +312,13 @@ class ScanlineVoParams:
             raise ValueError(f"key_points must be non-decreasing, got {tuple(kp)!r}")
         object.__setattr__(self, "key_points", tuple(int(v) for v in kp))
 
+        if self.trans_source not in _TRANS_SOURCES:
+            raise ValueError(f"trans_source must be one of {_TRANS_SOURCES}, got {self.trans_source!r}")
+        if not isinstance(self.ground, gp.GroundPlaneParams):
+            raise ValueError(f"ground must be a table of ground-plane parameters, got {self.ground!r}")  # noqa: TRY004
+        if self.trans_source == "ground" and self.trans_band is not None:
+            raise ValueError("trans_band and trans_source='ground' both choose where the translation comes from; "
+                             "set one")
         if self.tie_break not in _TIE_BREAKS:
             raise ValueError(f"tie_break must be one of {_TIE_BREAKS}, got {self.tie_break!r}")
         if self.precision not in _PRECISIONS:
@@ -561,6 +589,9 @@ class ScanlineVoKernels:
     trans_row_weights: np.ndarray | None
     """``1^T R_r`` for the translation crop (``trans_rows`` x the yaw columns), as ``yaw_row_weights``."""
 
+    ground: gp.GroundPlaneKernels | None
+    """The floor's top-view grid when ``trans_source`` is ``"ground"``, else None."""
+
     yaw_plan: _ComparePlan
     """Precomputed compare_segments layout for the column profile."""
 
@@ -591,6 +622,9 @@ class ScanlineVoState:
     prev_height_v: float
     """Last accepted height change, dimensionless map units per frame."""
 
+    ground: gp.GroundPlaneState | None = None
+    """The ground translation's memory when ``trans_source`` is ``"ground"``, else None."""
+
 
 @dataclass(frozen=True)
 class ScanlineVoResult:
@@ -598,7 +632,7 @@ class ScanlineVoResult:
 
     trans_v: float
     """Translation this frame, dimensionless map units (``trans_scale`` x the yaw match's score, or the
-    ``trans_band``'s; or held)."""
+    ``trans_band``'s; or held; or ``ground.scale`` x the floor's step in eye heights)."""
 
     yaw_rot_v_rad: float
     """Yaw change this frame, radians (positive offset = content moved to higher columns)."""
@@ -623,7 +657,8 @@ class ScanlineVoResult:
     negative, so it carries the sign of the shift."""
 
     trans_accepted: bool
-    """Whether the raw translation passed ``max_trans_v`` (False: the previous value was held)."""
+    """Whether the raw translation passed ``max_trans_v`` (False: the previous value was held); with
+    ``trans_source="ground"``, whether the floor's step was believed (False: NeuroSLAM's converted)."""
 
     yaw_accepted: bool
     """Whether the raw yaw passed ``max_yaw_rot_deg``."""
@@ -689,6 +724,11 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
         trans_rows = _band_rows("trans_band", params.trans_band, rows)
         trans_w = _frozen(resize_matrix(trans_rows[1] - trans_rows[0], params.yaw_resize[0]).sum(axis=0))
     h_idx, h_w = _band(h_r)
+    ground = None
+    if params.trans_source == "ground":
+        # The yaw columns span fov_deg (its definition), so they set the focal length.
+        ground = gp.build_ground(params.ground, (rows, cols),
+                                 0.5 * (yc1 - yc0) / math.tan(math.radians(params.fov_deg) / 2.0))
     return ScanlineVoKernels(
         params=params,
         image_shape=(rows, cols),
@@ -705,6 +745,7 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
         same_crop=(yaw_rows, yaw_cols) == (height_rows, height_cols),
         trans_rows=trans_rows,
         trans_row_weights=trans_w,
+        ground=ground,
         yaw_plan=_compare_plan(params.yaw_resize[1], params.shift_match_hori, params.precision),
         height_plan=_compare_plan(params.height_resize[0], params.shift_match_vert, params.precision),
     )
@@ -722,6 +763,7 @@ def init_state(kernels: ScanlineVoKernels) -> ScanlineVoState:
         prev_yaw_deg=0.0,
         prev_trans_v=p.init_trans_v,
         prev_height_v=0.0,
+        ground=gp.init_ground() if kernels.ground is not None else None,
     )
 
 
@@ -839,6 +881,13 @@ def step(
     trans_accepted = not trans_v > p.max_trans_v
     if not trans_accepted:
         trans_v = state.prev_trans_v
+    # The profile's value keeps its own hold rule (the state's memory); the ground's replaces the output.
+    out_trans, ground = trans_v, None
+    if kernels.ground is not None:
+        assert state.ground is not None
+        ground, g = gp.ground_step(kernels.ground, state.ground, image, math.radians(yaw_deg), mode, trans_v)
+        out_trans = p.init_trans_v if g.source == "first" else p.ground.scale * g.step
+        trans_accepted = g.source in ("floor", "ramp", "turn")
 
     # ---- height: row profile after dropping the columns the raw yaw offset slid out ----
     if kernels.same_crop:
@@ -880,10 +929,12 @@ def step(
         prev_yaw_deg=yaw_deg,
         prev_trans_v=trans_v,
         prev_height_v=height_v,
+        ground=ground,
     )
     # MATLAB's 2-entry KEY_POINT_SET variant overwrites the translation *output* with 2 after the
     # VO call (spec (a), "2-entry variant"); the VO's own previous-translation memory is untouched.
-    out_trans = 2.0 if len(p.key_points) == 2 else trans_v
+    if len(p.key_points) == 2:
+        out_trans = 2.0
     result = ScanlineVoResult(
         trans_v=out_trans,
         yaw_rot_v_rad=yaw_deg * math.pi / 180.0,

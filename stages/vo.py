@@ -1,4 +1,5 @@
-"""The ``vo`` stage: NeuroSLAM's scanline visual odometry over ``/camera/image``.
+"""The ``vo`` stage: NeuroSLAM's scanline visual odometry over ``/camera/image``, its translation by
+default from the floor's motion (``stages.ground_plane``).
 
 The maths lives in ``stages.scanline_vo``; this adapter reads the frame's pixels (decoded once by the
 runner), picks the ramp mode from the frame index (the frame index is the image's index in its source,
@@ -37,7 +38,9 @@ class VoState:
 
 class VoStage:
     name: ClassVar[str] = "vo"
-    VERSION: ClassVar[int] = 1
+    # 2: the translation defaults to the floor's (trans_source="ground"); a version-1 recording's params
+    # have no trans_source, so replaying one takes the new default unless --set vo.trans_source=profile.
+    VERSION: ClassVar[int] = 2
     Params: ClassVar[type] = svo.ScanlineVoParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(topics.CAMERA_IMAGE, CompressedImage),)
     outputs: ClassVar[tuple[Port, ...]] = (Port(ODOMETRY_TOPIC, VoOdometry), Port(POSE_TOPIC, PoseInFrame))

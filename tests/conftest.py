@@ -175,7 +175,8 @@ def kitti_run(kitti_rec: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     from stages.vo import VoStage
 
     out = tmp_path_factory.mktemp("kitti_run") / "run.mcap"
-    params = config.build_params(VoStage.Params, "vo", {})
+    # NeuroSLAM's own translation: the runs these fixtures serve are compared with its Python port's.
+    params = config.build_params(VoStage.Params, "vo", {"trans_source": "profile"})
     run_stages(Recording(kitti_rec), out, [(VoStage, params)], command="test")
     return out
 

@@ -37,7 +37,7 @@ def test_run_writes_outputs_provenance_and_layers_on_its_parent(kitti_rec: Path,
     assert rec.channels["/vo/odometry"].message_count == 160
     assert rec.metadata["pipeline.parent"]["sha256"] == Recording(kitti_rec).sha256()
     stage = rec.metadata["pipeline.stage.vo"]
-    assert stage["version"] == "1" and json.loads(stage["params"])["fov_deg"] == 75.0
+    assert stage["version"] == "2" and json.loads(stage["params"])["fov_deg"] == 75.0
     assert rec.metadata["pipeline.source"] == Recording(kitti_rec).metadata["pipeline.source"]
     config = json.loads(next(a.data for a in rec.attachments() if a.name == "config.json"))
     assert config["vo"]["fov_deg"] == 75.0
@@ -54,12 +54,21 @@ def test_run_writes_outputs_provenance_and_layers_on_its_parent(kitti_rec: Path,
 
 
 def test_run_is_deterministic(kitti_rec: Path, kitti_run: Path, tmp_path: Path) -> None:
-    code, _o, err = _cli("run", str(kitti_rec), "-o", str(tmp_path / "again.mcap"), "--stages", "vo")
+    # NeuroSLAM's translation (the fixture's) and the default, the floor's: each twice, the same bytes.
+    code, _o, err = _cli("run", str(kitti_rec), "-o", str(tmp_path / "again.mcap"), "--stages", "vo",
+                         "--set", "vo.trans_source=profile")
     assert code == 0, err
-    a, b = channel_payloads(kitti_run), channel_payloads(tmp_path / "again.mcap")
-    assert a.keys() == b.keys()
-    for topic in a.keys() - TIMING:
-        assert a[topic] == b[topic], topic
+    pairs = [(kitti_run, tmp_path / "again.mcap")]
+    for name in ("ground1.mcap", "ground2.mcap"):
+        code, _o, err = _cli("run", str(kitti_rec), "-o", str(tmp_path / name), "--stages", "vo")
+        assert code == 0, err
+    pairs.append((tmp_path / "ground1.mcap", tmp_path / "ground2.mcap"))
+    for first, second in pairs:
+        a, b = channel_payloads(first), channel_payloads(second)
+        assert a.keys() == b.keys()
+        for topic in a.keys() - TIMING:
+            assert a[topic] == b[topic], topic
+    assert channel_payloads(kitti_run)["/vo/odometry"] != channel_payloads(tmp_path / "ground1.mcap")["/vo/odometry"]
 
 
 def test_replay_without_override_is_byte_identical(kitti_run: Path, tmp_path: Path) -> None:
@@ -148,7 +157,7 @@ def test_truncated_recording_is_recovered(kitti_run: Path, tmp_path: Path, keep:
     assert m, err
     recovered, last = int(m.group(1)), int(m.group(2))
     assert 0 < recovered < 5 * 160 and 0 < last < 159
-    assert "partial" in stdout.splitlines()[0] and "pipeline.stage.vo" not in stdout and "vo v1" in stdout
+    assert "partial" in stdout.splitlines()[0] and "pipeline.stage.vo" not in stdout and "vo v2" in stdout
     out = tmp_path / "replayed.mcap"
     code, stdout, err = _cli("replay", "--stage", "vo", str(cut), "-o", str(out))
     assert code == 0, err

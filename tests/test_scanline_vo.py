@@ -6,15 +6,16 @@ import csv
 import itertools
 import math
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
 
 from stages.imresize import imresize, resize_matrix
+from stages import scanline_vo as svo
 from stages.scanline_vo import (
     ScanlineVoKernels,
-    ScanlineVoParams,
     ScanlineVoResult,
     build_kernels,
     column_profile,
@@ -24,6 +25,14 @@ from stages.scanline_vo import (
     step,
     vo_mode,
 )
+
+
+
+def ScanlineVoParams(**kw: Any) -> svo.ScanlineVoParams:  # noqa: N802 (stands in for the class)
+    """NeuroSLAM's VO as its Python port and MATLAB run it, its own translation (``trans_source="profile"``):
+    what this file checks against them. The floor's translation, the default, is tests/test_ground_plane.py's."""
+    return svo.ScanlineVoParams(**{"trans_source": "profile", **kw})
+
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 IMAGE_DIR = SHARED / "data" / "kitti07_f160" / "image_0_480x270"
