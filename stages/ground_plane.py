@@ -129,9 +129,10 @@ class GroundPlaneParams:
 
     min_contrast: float = 0.05
     """A frame's floor is believed only if its best shift scores at least this share below the median
-    shift's (``block_shifts``' contrast; 0.13-0.5 on our routes' floors, at the 99th and 1st
-    percentiles): a floor without texture scores every shift alike, and its step is noise. Such a frame
-    takes NeuroSLAM's translation converted (as its own map units before any floor was believed)."""
+    shift's (``block_shifts``' contrast: on every third frame of six of our routes, 2,624 frames, its
+    median is 0.42-0.53 per route, its 1st percentile 0.07-0.25, and 7 frames fall below 0.05): a floor
+    without texture scores every shift alike, and its step is noise. Such a frame takes NeuroSLAM's
+    translation converted (as its own map units over ``scale`` before any floor was believed)."""
 
     turn_cap_deg: float = 0.35
     """In a level frame turning more than this, degrees (one yaw column at NeuroSLAM's 75 degrees over
