@@ -146,9 +146,10 @@ class GroundPlaneParams:
     """Map units per eye height: the VO's translation is ``scale`` x the step. 2 puts a 1.4-1.6 m eye
     height at 1.43-1.25 units per metre, inside the range of NeuroSLAM's units the experience map's
     defaults were measured on (0.64-1.8 on our routes). Measured on our routes: at 1.5 (0.94 units per
-    metre in the corridors) corridor-ring took 75 false closures of 2,428; at 2.5, 10 of 148 on held-out
-    corridor-ring seed 6 (near misses 2.0-2.7 m along the corridor); at 2, none on seeds 1-10, and one
-    without templates (of 4, corridor-twice seed 5: that map +1.9 % of the path from the VO). With the
+    metre in the corridors) corridor-ring took 75 false closures (of 1,214 over 28 routes and seeds,
+    before the turn cap); at 2.5, 10 of 148 on held-out corridor-ring seed 6 (near misses 2.0-2.7 m
+    along the corridor); at 2, none on seeds 1-10, and one without templates (of 4, corridor-twice seed
+    5: that map +1.9 % of the path from the VO). With the
     camera's height in metres here the VO is in metres, but the map's distances (``expmap.near_xy``, its
     gates) would want rescaling."""
 
