@@ -188,7 +188,9 @@ class GroundPlaneKernels:
     focal: float
     """Focal length, pixels."""
     cx: float
+    """Principal point's column, pixels (the image centre)."""
     cy: float
+    """Principal point's row, pixels (the image centre)."""
     lateral: np.ndarray
     """(rows, cols) lateral offset of every top-view cell, eye heights."""
     forward: np.ndarray
@@ -202,6 +204,9 @@ class GroundPlaneKernels:
     """Most negative shift searched, cells."""
     high: int
     """Largest shift searched, cells."""
+    level_maps: tuple[np.ndarray, np.ndarray]
+    """``cv2.remap``'s (x, y) pixel maps of the unturned grid: every frame's own view uses them, and so
+    does the previous frame's when the VO reads no turn."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -258,7 +263,14 @@ def build_ground(params: GroundPlaneParams, image_shape: tuple[int, int], focal:
     edges = np.linspace(low, n, p.blocks + 1).round().astype(np.intp)
     centres = near + p.cell * 0.5 * (edges[:-1] + edges[1:] - 1)
     return GroundPlaneKernels(params=p, focal=focal, cx=cx, cy=cy, lateral=lat, forward=fwd, edges=edges,
-                              centres=centres, low=int(low), high=int(high))
+                              centres=centres, low=int(low), high=int(high),
+                              level_maps=_pixel_maps(focal, cx, cy, lat, fwd))
+
+
+def _pixel_maps(focal: float, cx: float, cy: float, lateral: np.ndarray, forward: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel each top-view cell samples (``x = cx + f X / Z``, ``y = cy + f / Z``), float32 for remap."""
+    return ((cx + focal * lateral / forward).astype(np.float32), (cy + focal / forward).astype(np.float32))
 
 
 def init_ground() -> GroundPlaneState:
@@ -269,11 +281,12 @@ def init_ground() -> GroundPlaneState:
 def top_view(kernels: GroundPlaneKernels, image: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
     """The floor's top view of ``image`` (float32), the grid turned by ``yaw_rad`` (the previous frame's
     view seen from this frame's heading), high-passed."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    lat = c * kernels.lateral - s * kernels.forward
-    fwd = s * kernels.lateral + c * kernels.forward
-    map_x = (kernels.cx + kernels.focal * lat / fwd).astype(np.float32)
-    map_y = (kernels.cy + kernels.focal / fwd).astype(np.float32)
+    if yaw_rad == 0.0:
+        map_x, map_y = kernels.level_maps
+    else:
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        map_x, map_y = _pixel_maps(kernels.focal, kernels.cx, kernels.cy, c * kernels.lateral - s * kernels.forward,
+                                   s * kernels.lateral + c * kernels.forward)
     view = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return view - cv2.GaussianBlur(view, (0, 0), kernels.params.highpass_sigma)
 
