@@ -219,7 +219,7 @@ def _run(parent: Recording, out_path: Path, staged: list[tuple[type, Any]], *, c
          progress: ProgressFn | None, stage_extra: dict[str, dict[str, str]] | None, sink: FrameSink | None,
          flat: bool, drop: set[str], drop_stages: set[str]) -> RunResult:
     ordered = registry.order([cls for cls, _ in staged])
-    params_of = {cls.name: p for cls, p in staged}
+    params_of = _resolve_upstream(parent, {cls.name: p for cls, p in staged})
     produced = {p.topic for cls in ordered for p in cls.outputs} | {timing_topic(c.name) for c in ordered}
     externals = _external_inputs(parent, staged, produced)
     required = {cls.name: [p.topic for p in cls.inputs if p.topic in externals and not p.optional]
@@ -372,6 +372,29 @@ def _decode(parent: Recording, schema: type, decoder: Callable[[bytes], Any], m:
         return codec.from_proto(schema, decoder(m.data))
     except codec.CodecError as exc:
         raise PipelineError(f"{parent.path}: {m.topic} at frame {m.frame}: {exc}") from None
+
+
+def _resolve_upstream(parent: Recording, params_of: dict[str, Any]) -> dict[str, Any]:
+    """``params_of`` with every parameter that defaults to another stage's filled in (a ``Params`` with a
+    ``resolved(upstream)`` method: ``vt.fov_deg`` is the VO's): from this run's parameters of that stage,
+    else those the parent chain was made with. The recorded parameters are the resolved ones, so a replay
+    uses the same numbers."""
+    upstream: dict[str, Any] = {}
+    for name, record in provenance.stage_records(parent.metadata).items():
+        try:
+            upstream[name] = json.loads(record.get("params", "{}"))
+        except json.JSONDecodeError:
+            continue  # a damaged record: that stage's defaults apply, as without it
+    upstream.update({name: params_dict(p) for name, p in params_of.items()})
+    out = dict(params_of)
+    for name, params in params_of.items():
+        resolve = getattr(params, "resolved", None)
+        if resolve is not None:
+            try:
+                out[name] = resolve(upstream)
+            except ValueError as exc:
+                raise PipelineError(f"stage {name}: {exc}") from None
+    return out
 
 
 def _write_metadata(out: RecordingWriter, parent: Recording, ordered: list[type], params_of: dict[str, Any],

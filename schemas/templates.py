@@ -50,3 +50,7 @@ class VtMatch:
     does, they are the other places this view may be."""
     alternate_scores: tuple[float, ...] = ()
     """Their scores, as ``score``."""
+    view_yaw_rad: float = 0.0
+    """Yaw of this frame's view relative to the view ``template_id`` was made from, radians,
+    counter-clockwise positive as ``/vo/odometry``'s (from ``shift_x_px`` through the camera's pinhole,
+    ``vt.fov_deg``); 0 on a creation. The experience map turns a re-entered node's link by it."""

@@ -32,12 +32,14 @@ outside the gate, ``rival_factor``, and repetitions of the stretch just behind) 
 
 Activating an existing node other than the active one is a loop closure: a link from the active node to it
 (when that link does not exist yet) carries the motion dead-reckoned since the active node, the dead
-reckoning restarts from the node, and the node's pose becomes the map's pose. Deliberate differences from
-the NeuroSLAM port (reference/neuroslam.md, "Port vs MATLAB"): the matched node is the node itself, not the
-node numbered like its template (bug 4); relaxation covers every node, the newest included (bug 5); link
-headings are ``+atan2`` (bug 6, no y-mirror: the map lives in the VO odometry's frame, x forward, y left,
-z up); re-matching the active node keeps its dead reckoning (NeuroSLAM would zero it and jump back); and the
-score is eq. 14 (per-group norms, no reflected yaw term).
+reckoning restarts from the node, and the node's pose becomes the map's pose. With ``view_yaw`` (verified
+matching) the view's yaw relative to the node's, from ``/vt/match``'s ``view_yaw_rad``, turns both: the
+link says the node faces that much less than the map's pose, and the dead reckoning restarts that much
+turned. Deliberate differences from the NeuroSLAM port (reference/neuroslam.md, "Port vs MATLAB"): the
+matched node is the node itself, not the node numbered like its template (bug 4); relaxation covers every
+node, the newest included (bug 5); link headings are ``+atan2`` (bug 6, no y-mirror: the map lives in the
+VO odometry's frame, x forward, y left, z up); re-matching the active node keeps its dead reckoning
+(NeuroSLAM would zero it and jump back); and the score is eq. 14 (per-group norms, no reflected yaw term).
 
 Outputs: ``/expmap/pose`` every frame (the active node's pose after this frame's relaxation, frame
 ``map``); ``/expmap/graph`` every ``graph_every`` frames and once more, ``final=True``, after the last
@@ -319,6 +321,13 @@ class ExpmapParams:
     """Pose graph: largest number of Levenberg-Marquardt iterations per kernel of the final solve (it stops
     on convergence)."""
 
+    view_yaw: bool = True
+    """With /vt/match and ``verify``: re-entering a node of the view's own template, take the view's yaw
+    relative to the node's view from the templates' column shift (``view_yaw_rad`` now minus its value when
+    the node was made; OpenRatSLAM's relative angle). False: the node faces as the map's pose does
+    (NeuroSLAM), and a place re-entered mid-turn, a few frames off the node's heading, closes 5-10 degrees
+    off (carpark-loops seed 1 at 0.26 m/frame, README)."""
+
     def __post_init__(self) -> None:
         for name in ("threshold", "template_threshold", "mu_gc", "mu_hdc", "correction", "cells_per_ring"):
             value = getattr(self, name)
@@ -440,6 +449,9 @@ class ExpmapState:
     node_fit: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """How well the view fitted the node's template when the node was created: /vt/match's score then, 0
     for the node made with its template, and without templates (entries ``[:graph.num_nodes]``)."""
+    node_view_yaw: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """The view's yaw relative to the node's template's view when the node was created (/vt/match's
+    ``view_yaw_rad``; 0 as ``node_fit``), radians (entries ``[:graph.num_nodes]``)."""
 
     def copy(self) -> ExpmapState:
         return ExpmapState(self.graph.copy(), self.local.copy(), self.current, self.prev_template,
@@ -448,7 +460,7 @@ class ExpmapState:
                            self.turned, self.odometer, self.node_odometer.copy(), self.hyps,
                            self.accepted, self.rejected, None if self.weights is None else self.weights.copy(),
                            self.climb, self.node_climb.copy(), self.turn, self.node_turn.copy(),
-                           self.node_fit.copy())
+                           self.node_fit.copy(), self.node_view_yaw.copy())
 
     def record(self, frame: int, t_ns: int) -> None:
         if self.num_frames == len(self.rec_frame):
@@ -468,8 +480,8 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
     # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio; 4: fit_ratio; 5:
-    # reentry_anchors, weak_view_ratio; 6: near_fit (a replay of an older map notes the change)
-    VERSION: ClassVar[int] = 6
+    # reentry_anchors, weak_view_ratio; 6: near_fit; 7: view_yaw (a replay of an older map notes the change)
+    VERSION: ClassVar[int] = 7
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),
@@ -558,23 +570,26 @@ class ExpmapStage:
         return np.array([gc.x_cells, gc.y_cells, gc.z_cells, hd.yaw_cells, hd.height_cells]) % ring
 
     @staticmethod
-    def _create(state: ExpmapState, cells: np.ndarray, frame: int, template: int, fit: float = 0.0) -> None:
-        """A new node placed by eq. 16 from the active node and linked from it (eq. 15); ``fit`` is the
-        template's score on this view (``ExpmapState.node_fit``)."""
+    def _create(state: ExpmapState, cells: np.ndarray, frame: int, template: int, fit: float = 0.0,
+                view_yaw: float = 0.0) -> None:
+        """A new node placed by eq. 16 from the active node and linked from it (eq. 15); ``fit`` and
+        ``view_yaw`` are the template's score on this view and the view's yaw relative to the template's
+        (``ExpmapState.node_fit``, ``node_view_yaw``)."""
         g = state.graph
         geom = eg.link_geometry(state.local)
         new = eg.add_node(g, eg.place(g.pose[:, state.current], geom), cells, frame, template)
         eg.add_link(g, state.current, new, geom)
         state.current = new
         state.local[:] = 0.0
-        ExpmapStage._stamp(state, fit)
+        ExpmapStage._stamp(state, fit, view_yaw)
 
     @staticmethod
-    def _stamp(state: ExpmapState, fit: float = 0.0) -> None:
-        """Record the odometers (distance, climb, turn) and the template's fit at the newest node's creation."""
+    def _stamp(state: ExpmapState, fit: float = 0.0, view_yaw: float = 0.0) -> None:
+        """Record the odometers (distance, climb, turn), the template's fit and the view's yaw relative to the
+        template at the newest node's creation."""
         i = state.graph.num_nodes - 1
         for name, value in (("node_odometer", state.odometer), ("node_climb", state.climb),
-                            ("node_turn", state.turn), ("node_fit", fit)):
+                            ("node_turn", state.turn), ("node_fit", fit), ("node_view_yaw", view_yaw)):
             arr = getattr(state, name)
             if i >= len(arr):
                 arr = eg.grown(arr, max(2 * len(arr), i + 1))
@@ -582,16 +597,28 @@ class ExpmapStage:
             arr[i] = value
 
     @staticmethod
-    def _activate(state: ExpmapState, target: int) -> None:
-        """Loop closure onto an existing node (no-op for the active node itself)."""
+    def _activate(state: ExpmapState, target: int, turned: float = 0.0) -> None:
+        """Loop closure onto an existing node (no-op for the active node itself); ``turned`` is the view's yaw
+        relative to the node's (radians): the node faces that much less than the map's pose now."""
         if target == state.current:
             return
         g = state.graph
         if not eg.has_link(g, state.current, target):
-            eg.add_link(g, state.current, target, eg.link_geometry(state.local), closure=True)
+            local = state.local.copy()
+            local[eg.YAW] = eg.wrap_angle(float(local[eg.YAW]) - turned)
+            eg.add_link(g, state.current, target, eg.link_geometry(local), closure=True)
         state.current = target
         state.local[:] = 0.0
+        state.local[eg.YAW] = turned
         state.loop_closures += 1
+
+    @staticmethod
+    def _view_turn(ctx: ExpmapParams, state: ExpmapState, node: int, vt: VtMatch | None) -> float:
+        """The view's yaw relative to ``node``'s view (radians; ``view_yaw``): both views against the node's
+        template, which must be the one this view matched (an alternate's shift is not reported)."""
+        if not ctx.view_yaw or vt is None or int(state.graph.template[node]) != vt.template_id:
+            return 0.0
+        return float(eg.wrap_angle(vt.view_yaw_rad - float(state.node_view_yaw[node])))
 
     # --- verified matching (module docstring, "Verification") ---------------------------------------
 
@@ -672,7 +699,7 @@ class ExpmapStage:
             if not pool.any():
                 pool = near
             pick = int(np.flatnonzero(pool)[np.argmin(dxy[pool])])
-            self._activate(state, int(cand[pick]))
+            self._activate(state, int(cand[pick]), self._view_turn(ctx, state, int(cand[pick]), vt))
             if ctx.reentry_anchors and age[pick] >= ctx.min_loop:
                 state.travelled = state.turned = 0.0
             state.prev_template = template
@@ -700,7 +727,7 @@ class ExpmapStage:
             wide = far & (dxy <= ctx.rival_factor * wide_xy) & (dyaw <= ctx.rival_factor * wide_yaw)
             if self._verify(ctx, state, cand, score, delta, plausible, wide,
                             self._echoes(ctx, state, cand, age, level), frame, now,
-                            math.inf if vt is None else vt.score):
+                            vt):
                 state.prev_template = template
                 return
         elif fresh and old.any():
@@ -708,7 +735,9 @@ class ExpmapStage:
         state.prev_template = template
         # No node of this place is near: a new node (while the place stays the same, the next frames find
         # it near and stay on it, so nodes are at most near_xy, or near_xy_cells, apart).
-        self._create(state, cells, frame, template, 0.0 if vt is None or vt.created else vt.score)
+        matched = vt is not None and not vt.created
+        self._create(state, cells, frame, template, vt.score if matched else 0.0,
+                     vt.view_yaw_rad if matched else 0.0)
 
     @staticmethod
     def _echoes(ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, age: np.ndarray,
@@ -727,9 +756,9 @@ class ExpmapStage:
 
     def _verify(self, ctx: ExpmapParams, state: ExpmapState, cand: np.ndarray, score: np.ndarray,
                 delta: np.ndarray, plausible: np.ndarray, wide: np.ndarray, echo: np.ndarray, frame: int,
-                now: np.ndarray, view: float) -> bool:
-        """Feed one far match into the hypothesis tracking; True when it completed a verified closure. ``view``
-        is the template's score on this frame's view (inf without templates).
+                now: np.ndarray, vt: VtMatch | None) -> bool:
+        """Feed one far match into the hypothesis tracking; True when it completed a verified closure. ``vt``
+        is this frame's template match (None without templates).
 
         Every visit (run of nodes made less than ``unique_gap`` apart) among the candidates is a hypothesis
         about the map's correction: the plausible ones (within the odometric gate) can close, the rivals
@@ -743,6 +772,7 @@ class ExpmapStage:
         keeps its own hypothesis alive, so the match waits, e.g. for a corner. Of the candidates that
         agree, the best-scoring (eq. 14) is the node matched; ties go to the one whose correction is
         closest to the hypothesis's (or, starting one, the smallest)."""
+        view = math.inf if vt is None else vt.score  # how well the view fits its template
         live = [h for h in state.hyps if frame - h.frame <= ctx.seq_gap]
         if not plausible.any():
             state.rejected += 1
@@ -790,7 +820,8 @@ class ExpmapStage:
             if any(h.old and h.count >= ctx.seq_matches for h in grown):
                 state.rejected += 1  # ambiguous: another place is still being confirmed
             return False
-        self._activate(state, (in_a_row or only_live)[0].node)
+        node = (in_a_row or only_live)[0].node
+        self._activate(state, node, self._view_turn(ctx, state, node, vt))
         state.hyps = ()
         state.accepted += 1
         state.travelled = state.turned = 0.0

@@ -28,7 +28,9 @@ No file I/O, no framework imports.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -173,6 +175,13 @@ class VisualTemplateParams:
     screen: int = 32
     """Templates kept by the screened search's descriptor ranking (the exact score decides among them)."""
 
+    fov_deg: float | None = None
+    """Horizontal field of view of ``crop_cols``, degrees: it turns the best shift's columns into the yaw
+    of the view relative to its template's view (``view_yaw``, ``/vt/match``'s ``view_yaw_rad``). None:
+    the VO's ``vo.fov_deg`` (``resolved``: of the same run, else as the input recording's VO was run,
+    else the VO's default), which is the field of view of these columns while ``vo.yaw_cols`` and
+    ``crop_cols`` are the same (both every column by default); with other crops, give it."""
+
     alternates: int = 8
     """On a match, up to this many other templates that also score below ``match_threshold`` are
     reported (lowest score first; 0 reports none). They change nothing here: where the view repeats (a
@@ -214,6 +223,26 @@ class VisualTemplateParams:
             raise ValueError(f"search must be one of {_SEARCHES}, got {self.search!r}")
         object.__setattr__(self, "screen", _count("screen", self.screen, 1))
         object.__setattr__(self, "alternates", _count("alternates", self.alternates, 0))
+        if self.fov_deg is not None:
+            fov = _real("fov_deg", self.fov_deg)
+            if not 0.0 < fov < 180.0:
+                raise ValueError(f"fov_deg must be in (0, 180) degrees, got {fov}")
+            object.__setattr__(self, "fov_deg", fov)
+
+    def resolved(self, upstream: Mapping[str, Mapping[str, Any]]) -> VisualTemplateParams:
+        """These parameters with ``fov_deg`` None replaced by the VO's field of view: ``upstream`` maps a
+        stage name to its parameters as plain values (this run's, over those the input was made with);
+        without a ``vo`` entry, the VO's defaults. Refuses (ValueError) when the VO's yaw crop and
+        ``crop_cols`` differ, since the VO's field of view then covers other columns."""
+        if self.fov_deg is not None:
+            return self
+        vo = upstream.get("vo", {})
+        default = svo.ScanlineVoParams()
+        yaw_cols = vo.get("yaw_cols", default.yaw_cols)
+        if (None if yaw_cols is None else tuple(yaw_cols)) != self.crop_cols:
+            raise ValueError(f"fov_deg: vo.yaw_cols {yaw_cols} and vt.crop_cols {self.crop_cols} differ, so "
+                             f"vo.fov_deg is not the field of view of the templates' columns; set vt.fov_deg")
+        return replace(self, fov_deg=float(vo.get("fov_deg", default.fov_deg)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -389,6 +418,10 @@ class VtResult:
 
     alternate_scores: tuple[float, ...] = ()
     """Their scores."""
+
+    view_yaw: float = 0.0
+    """Yaw of the view relative to ``template_id``'s view, radians, counter-clockwise positive as the VO's
+    (``view_yaw``); 0 on a creation (the view is the template's own)."""
 
 
 def _shift_table(max_y: int, max_x: int) -> tuple[np.ndarray, np.ndarray]:
@@ -763,5 +796,18 @@ def step(kernels: VtKernels, state: TemplateBank, image: np.ndarray,
         cells=tuple(float(v) for v in store.cells[vt_id - 1]),  # type: ignore[arg-type]
         alternates=() if create else tuple(int(r) + 1 for r in alt_rows),
         alternate_scores=() if create else tuple(float(v) for v in alt_scores),
+        view_yaw=0.0 if create else view_yaw(p, shift_x),
     )
     return new, result
+
+
+def view_yaw(params: VisualTemplateParams, shift_x: float) -> float:
+    """Yaw of a view relative to the template it matched at column shift ``shift_x`` (resized pixels),
+    radians, counter-clockwise positive. A camera turned left sees the scene move right, to higher columns
+    (``VtResult.shift_x``); through the pinhole whose ``fov_deg`` spans the crop's ``resize[1]`` columns,
+    a shift of s columns at the centre is ``atan(s / f)``, f the focal length in those columns. This is
+    the relative angle OpenRatSLAM's experience map gives a link to a re-entered experience. Without a
+    resolved ``fov_deg`` (outside a run), the VO's default."""
+    fov = params.fov_deg if params.fov_deg is not None else svo.ScanlineVoParams().fov_deg
+    focal = 0.5 * params.resize[1] / math.tan(math.radians(0.5 * fov))
+    return math.atan(float(shift_x) / focal)

@@ -51,7 +51,7 @@ def _stored_cells(inputs: FrameInputs) -> tuple[float, float, float, float, floa
 
 class VtStage:
     name: ClassVar[str] = "vt"
-    VERSION: ClassVar[int] = 2  # 2: /vt/match lists the alternate templates
+    VERSION: ClassVar[int] = 3  # 2: /vt/match lists the alternate templates; 3: and the view's yaw
     Params: ClassVar[type] = VtParams
     # The template stage at frame k stores the cells' decoded state of frame k-1 (NeuroSLAM's main loop).
     inputs: ClassVar[tuple[Port, ...]] = (Port(topics.CAMERA_IMAGE, CompressedImage),
@@ -60,7 +60,7 @@ class VtStage:
     outputs: ClassVar[tuple[Port, ...]] = (Port(MATCH_TOPIC, VtMatch),)
 
     def setup(self, params: vtm.VisualTemplateParams) -> vtm.VisualTemplateParams:
-        return params
+        return params.resolved({})  # a run resolves fov_deg from its VO first; this covers direct use
 
     def init(self, ctx: vtm.VisualTemplateParams) -> VtState:
         return VtState()
@@ -90,5 +90,5 @@ class VtStage:
             shift_x_px=r.shift_x, shift_y_px=r.shift_y, gc_x_cells=gx, gc_y_cells=gy, gc_z_cells=gz,
             hdc_yaw_cells=yaw, hdc_height_cells=height, best_template_id=r.best_id,
             stored_gc_valid=bool(finite[:3].all()), stored_hdc_valid=bool(finite[3:].all()),
-            alternate_ids=r.alternates, alternate_scores=r.alternate_scores)
+            alternate_ids=r.alternates, alternate_scores=r.alternate_scores, view_yaw_rad=r.view_yaw)
         return VtState(kernels, bank), {MATCH_TOPIC: msg}

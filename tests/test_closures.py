@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from pipeline.evaluate import aligned_rmse
 from pipeline.stage import FrameInputs
 from schemas import Trajectory, VtMatch
 from stages import pose_graph as pg
@@ -591,6 +592,60 @@ def test_near_re_entry_prefers_the_node_the_template_fits() -> None:
         state, traj = _run(frames, near_fit=near_fit)
         node = int(np.asarray(traj.node_id)[381])
         assert int(state.graph.frame[node]) == made, (near_fit, int(state.graph.frame[node]))  # type: ignore[attr-defined]
+
+
+def _rounded_square(laps: float = 1.6, side: float = 12.0, radius: float = 3.0, v: float = 0.25,
+                    bias: float = 0.002) -> tuple[np.ndarray, list[FrameInputs]]:
+    """Laps of a square with arcs of ``radius`` for corners, ``v`` per frame (4.8 degrees a frame on the
+    arcs), the VO's yaw biased by ``bias`` rad/frame, the cells decoding the true pose and a template per
+    metre of the lap, whose ``view_yaw_rad`` is the true heading's difference from the heading at the
+    template's first frame (what vt reads from the columns' shift). On the arcs a metre is 19 degrees of
+    heading, so the second lap re-enters nodes whose views face up to that far from its own."""
+    from tests.test_expmap import _inputs
+
+    lap = 4 * (side + 0.5 * math.pi * radius)
+    x = y = yaw = 0.0
+    truth, frames, first_yaw = [], [], {}
+    for i in range(int(laps * lap / v)):
+        s = (i * v) % lap
+        along = s % (side + 0.5 * math.pi * radius)
+        dyaw = v / radius if along >= side else 0.0
+        yaw += dyaw
+        x += v * math.cos(yaw)
+        y += v * math.sin(yaw)
+        t = 1 + int(s // 1.0)
+        created = t not in first_yaw
+        first_yaw.setdefault(t, yaw)
+        vt = VtMatch(i, i, template_id=t, created=created, score=0.5,
+                     view_yaw_rad=0.0 if created else yaw - first_yaw[t])
+        truth.append((x, y, yaw))
+        frames.append(_inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0), trans_v=v,
+                              yaw_rot=dyaw + bias, vt=vt))
+    return np.array(truth), frames
+
+
+def test_a_re_entered_node_faces_as_its_view_did() -> None:
+    """Where the second lap re-enters a node mid-arc, its view faces up to 19 degrees from the node's. With
+    ``view_yaw`` every link between the laps says how the node faces to within the VO's bias since the
+    node it starts from (0.002 rad a frame); without it, as the map's pose faces, 5 degrees off or more on
+    the arcs. The map that knows is nearer the truth."""
+    truth, frames = _rounded_square()
+    err, rmse = {}, {}
+    for view_yaw in (True, False):
+        state, traj = _run(frames, view_yaw=view_yaw)
+        g = state.graph  # type: ignore[attr-defined]
+        k = g.num_links
+        fa, fb = g.frame[g.link_from[:k]], g.frame[g.link_to[:k]]
+        long = np.abs(fa - fb) > 30
+        assert long.sum() >= 20
+        want = truth[fb[long], 2] - truth[fa[long], 2]
+        err[view_yaw] = np.degrees(np.abs(np.angle(np.exp(1j * (g.geom[3, :k][long] - want)))))
+        est = np.array([traj.x, traj.y, np.zeros(len(traj.x))]).T  # type: ignore[attr-defined]
+        ref = np.c_[truth[np.asarray(traj.frames), :2], np.zeros(len(est))]  # type: ignore[attr-defined]
+        rmse[view_yaw] = aligned_rmse(est, ref, "se3")
+    assert err[True].max() < 0.5, err[True]
+    assert err[False].max() > 5.0
+    assert rmse[True] < 0.95 * rmse[False], rmse  # measured 0.170 against 0.187
 
 
 def test_climbing_links_take_the_yaw_correction() -> None:

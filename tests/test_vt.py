@@ -4,6 +4,7 @@ Python port's run on KITTI 07."""
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -11,7 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import codec, config
+from pipeline import codec, config, provenance
+from pipeline.errors import PipelineError
 from pipeline.recording import Recording, RecordingWriter
 from pipeline.runner import run_stages
 from pipeline.stage import FrameInputs, StageError
@@ -381,3 +383,70 @@ def test_crop_larger_than_the_image_is_a_stage_error() -> None:
     ctx = stage.setup(VtStage.Params(crop_rows=(0, 300)))
     with pytest.raises(StageError, match="stage vt at frame 0: crop_rows=.*exceeds the image height 270"):
         stage.step(ctx, stage.init(ctx), FrameInputs(0, 0, {"/camera/image": _png(textured(1))}, "vt"))
+
+
+# ---- the view's yaw ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("turn_deg", [-1.0, 2.0, 3.5, 5.0, 7.0, 9.0])
+def test_view_yaw_reads_a_rendered_turn_as_the_vo_does(turn_deg: float) -> None:
+    """A carpark view (seed 2, frame 60) rendered again turned on the spot: the template made from the first
+    matches the second with ``view_yaw`` the turn to within one column (1.8 degrees at 75 degrees over 48
+    columns), of the same sign as the VO's yaw over the same two frames (counter-clockwise positive).
+    Clockwise, NeuroSLAM's shift table pairs a negative column shift only with a negative row shift, so a
+    view turned right by more than about 2 degrees is not matched at all (measured: a new template)."""
+    from dataclasses import replace as moved
+
+    from pipeline.synth.sequence import make_sequence
+    from stages import scanline_vo as svo
+
+    seq = make_sequence("carpark", seed=2)
+    ren = seq.renderer()
+    pose = seq.pose(60)
+    a = ren.render(pose, 0)
+    b = ren.render(moved(pose, yaw=pose.yaw + math.radians(turn_deg)), 0)
+    params = vtm.VisualTemplateParams(initial_templates=1).resolved({"vo": {"fov_deg": seq.camera.fov_deg}})
+    kernels = vtm.build_kernels(params, a.shape)
+    bank, first = vtm.step(kernels, vtm.init_state(kernels), a, (0.0,) * 5)
+    _bank, second = vtm.step(kernels, bank, b, (0.0,) * 5)
+    assert first.created and not second.created and second.template_id == first.template_id
+    one_column = math.degrees(vtm.view_yaw(params, 1.0))
+    assert one_column == pytest.approx(1.83, abs=0.01)
+    assert abs(math.degrees(second.view_yaw) - turn_deg) <= one_column
+    k = svo.build_kernels(svo.ScanlineVoParams(trans_source="profile"), a.shape)
+    state, _r = svo.step(k, svo.init_state(k), a, 0)
+    _state, r = svo.step(k, state, b, 1)
+    assert math.copysign(1.0, r.yaw_rot_v_rad) == math.copysign(1.0, turn_deg)
+    assert second.view_yaw == 0.0 or math.copysign(1.0, second.view_yaw) == math.copysign(1.0, turn_deg)
+
+
+def test_fov_deg_is_the_vos_unless_the_crops_differ() -> None:
+    p = vtm.VisualTemplateParams()
+    assert p.fov_deg is None and p.resolved({}).fov_deg == 75.0
+    assert p.resolved({"vo": {"fov_deg": 81.8, "yaw_cols": None}}).fov_deg == 81.8
+    assert vtm.VisualTemplateParams(fov_deg=60.0).resolved({"vo": {"fov_deg": 81.8}}).fov_deg == 60.0
+    with pytest.raises(ValueError, match="vo.yaw_cols .* and vt.crop_cols .* differ.*set vt.fov_deg"):
+        vtm.VisualTemplateParams(crop_cols=(0, 400)).resolved({"vo": {"fov_deg": 81.8}})
+    with pytest.raises(ValueError, match="fov_deg must be in"):
+        vtm.VisualTemplateParams(fov_deg=180.0)
+
+
+def test_a_run_records_the_fov_its_vo_was_run_with(kitti_rec: Path, tmp_path: Path) -> None:
+    """``vt`` run over a VO recording takes ``fov_deg`` from the VO the recording was made with (kitti's
+    81.8 here), records the number, and refuses a template crop the VO's field of view does not cover."""
+    from stages.vo import VoStage
+
+    vo_params = config.build_params(VoStage.Params, "vo", {"fov_deg": "81.8", "trans_source": "profile"})
+    vo_rec = tmp_path / "vo.mcap"
+    run_stages(Recording(kitti_rec), vo_rec, [(VoStage, vo_params)], command="test")
+    out = tmp_path / "vt.mcap"
+    run_stages(Recording(vo_rec), out, [(VtStage, VtStage.Params())], command="test")
+    recorded = json.loads(provenance.stage_records(Recording(out).metadata)["vt"]["params"])
+    assert recorded["fov_deg"] == 81.8
+    matches = [m for m in _matches(out) if not m.created]
+    kitti = vtm.VisualTemplateParams(fov_deg=81.8)
+    assert matches and all(m.view_yaw_rad == vtm.view_yaw(kitti, m.shift_x_px) for m in matches)
+    assert any(m.shift_x_px != 0 for m in matches)
+    with pytest.raises(PipelineError, match="stage vt: fov_deg: vo.yaw_cols None and vt.crop_cols"):
+        run_stages(Recording(vo_rec), tmp_path / "bad.mcap", [(VtStage, VtStage.Params(crop_cols=(0, 400)))],
+                   command="test")
