@@ -4,9 +4,11 @@ Python port's run on KITTI 07."""
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -388,6 +390,15 @@ def test_crop_larger_than_the_image_is_a_stage_error() -> None:
 # ---- the view's yaw ---------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=1)
+def _carpark() -> tuple[Any, Any]:
+    """The carpark route, seed 2, and its renderer (the world's textures take a second or two to build)."""
+    from pipeline.synth.sequence import make_sequence
+
+    seq = make_sequence("carpark", seed=2)
+    return seq, seq.renderer()
+
+
 @pytest.mark.parametrize("turn_deg", [-1.0, 2.0, 3.5, 5.0, 7.0, 9.0])
 def test_view_yaw_reads_a_rendered_turn_as_the_vo_does(turn_deg: float) -> None:
     """A carpark view (seed 2, frame 60) rendered again turned on the spot: the template made from the first
@@ -397,11 +408,9 @@ def test_view_yaw_reads_a_rendered_turn_as_the_vo_does(turn_deg: float) -> None:
     view turned right by more than about 2 degrees is not matched at all (measured: a new template)."""
     from dataclasses import replace as moved
 
-    from pipeline.synth.sequence import make_sequence
     from stages import scanline_vo as svo
 
-    seq = make_sequence("carpark", seed=2)
-    ren = seq.renderer()
+    seq, ren = _carpark()
     pose = seq.pose(60)
     a = ren.render(pose, 0)
     b = ren.render(moved(pose, yaw=pose.yaw + math.radians(turn_deg)), 0)
