@@ -237,12 +237,11 @@ class VisualTemplateParams:
         if self.fov_deg is not None:
             return self
         vo = upstream.get("vo", {})
-        default = svo.ScanlineVoParams()
-        yaw_cols = vo.get("yaw_cols", default.yaw_cols)
+        yaw_cols = vo.get("yaw_cols", svo.ScanlineVoParams.yaw_cols)
         if (None if yaw_cols is None else tuple(yaw_cols)) != self.crop_cols:
             raise ValueError(f"fov_deg: vo.yaw_cols {yaw_cols} and vt.crop_cols {self.crop_cols} differ, so "
                              f"vo.fov_deg is not the field of view of the templates' columns; set vt.fov_deg")
-        return replace(self, fov_deg=float(vo.get("fov_deg", default.fov_deg)))
+        return replace(self, fov_deg=float(vo.get("fov_deg", svo.ScanlineVoParams.fov_deg)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -808,6 +807,7 @@ def view_yaw(params: VisualTemplateParams, shift_x: float) -> float:
     a shift of s columns at the centre is ``atan(s / f)``, f the focal length in those columns. This is
     the relative angle OpenRatSLAM's experience map gives a link to a re-entered experience. Without a
     resolved ``fov_deg`` (outside a run), the VO's default."""
-    fov = params.fov_deg if params.fov_deg is not None else svo.ScanlineVoParams().fov_deg
+    # The dataclass's field default, not an instance: building the VO's parameters costs ~30 us a match.
+    fov = params.fov_deg if params.fov_deg is not None else svo.ScanlineVoParams.fov_deg
     focal = 0.5 * params.resize[1] / math.tan(math.radians(0.5 * fov))
     return math.atan(float(shift_x) / focal)
