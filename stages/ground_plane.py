@@ -23,10 +23,38 @@ Gaussian's difference), so that light falling off with distance does not pin the
 Ramps. The camera stays level on a ramp, so it sees the floor ahead tilted: at distance ``Z`` the
 floor lies ``h - s Z`` below the eye (``s`` the grade, rise per metre). The flat top view then reads the
 step at apparent distance ``zeta`` (eye heights) as ``v (1 + s zeta)^2``: from ``y = f (h - s Z) / Z``,
-``zeta = Z / (h - s Z)``, so ``d zeta / d Z = (1 + s zeta)^2 / h``. In the ramp modes (``vo.key_points``)
-the top view's blocks give ``sqrt(shift)`` at several ``zeta``, a line ``sqrt(v) (1 + s zeta)``: its fit
-gives the grade, the grade's median over the ramp's last ``slope_frames`` frames steadies it, and the
-nearest block's shift divided by ``(1 + s zeta)^2`` gives the step.
+``zeta = Z / (h - s Z)``, so ``d zeta / d Z = (1 + s zeta)^2 / h``. The top view's blocks give
+``sqrt(shift)`` at several ``zeta``, a line ``sqrt(v) (1 + s zeta)``; its fit gives the grade of the floor
+ahead, and a fit that strays from a line by more than ``grade_residual`` (the view straddles the foot or
+the top of a ramp, where no one plane holds) is not kept. Every frame's fit is kept with the distance
+travelled, level or not, because the floor a fit reads lies ahead of the camera: the grade under the
+camera is the median of the last ``slope_frames`` fits made at least ``grade_lag`` of the blocks' mean
+distance before (a lag in distance, so it holds at any speed), and the grade in view the median of the
+last ``view_frames`` fits (the camera's grade when none of the last frames fitted). In the ramp modes
+(``vo.key_points``), held to the mode's sign and to ``max_grade``, and leaving out the fits of the other
+sign (a climb's floor does not fall):
+
+* the step is the nearest block's shift over ``(1 + s_c zeta)(1 + s_v zeta)``, ``s_c`` the camera's
+  grade and ``s_v`` the view's. On a plane both are ``s``, as above; where the floor bends ahead, the
+  camera's floor and the viewed floor differ, and the shift at ``zeta`` is ``(v + zeta w) / d``,
+  ``w = s_c v`` the camera's rise and ``d`` the viewed floor's depth below the eye, about
+  ``1 / (1 + s_v zeta)``.
+* the rise is the step times the camera's grade (``GroundStep.rise``, eye heights): the VO's height in
+  the floor's units (``vo.height_source``), where NeuroSLAM's height profile reads a texture-dependent
+  gain (on our carpark routes its climbs and descents differ by up to 2 x).
+
+Fits of the wrong sign come from a floor that tilts under the camera between frames: ``pipeline.synth``
+draws the floor as the camera's support plane, so at a ramp's foot the whole floor tips up by the
+change in grade ``ds`` and a block's apparent distance grows by about ``ds zeta^2``, which shrinks the
+far blocks' shift and reads as a falling floor (a rising one at a ramp's top). A camera that pitches
+with its vehicle sees the same kind of term from its pitch rate. With four blocks between 2.6 and 3.7
+eye heights that term cannot be told from a grade, so it is left to the median.
+
+Measured on the rendered carpark, carpark-twin and carpark-loops routes (31 cases: seeds 1-5 of each at
+its own speed and at 0.26 m a frame, and carpark seed 6): climbs read 0.88-1.02 x their rise and
+descents 0.94-1.37 x (a climb and its descent differ by a median 0.18 of the rise), with NeuroSLAM's
+profile 0.80-1.12 x and 0.49-1.98 x (0.24); the ramps' horizontal length 1.01-1.12 x (climbs) and
+1.00-1.30 x (descents), with the sixth release's single grade 1.15-1.30 x and 1.01-1.59 x.
 
 Where the floor is not seen (a wall close ahead at a corridor's end), the top view holds the wall, whose
 shift grows with its distance, and the step jumps. A level frame whose step differs from the last
@@ -108,7 +136,30 @@ class GroundPlaneParams:
     first a wall ahead reaches)."""
 
     slope_frames: int = 9
-    """Frames of a ramp whose fitted grades' median is used, frames."""
+    """Fits whose median is the grade under the camera (module docstring), frames."""
+
+    view_frames: int = 3
+    """Fits, of the last ``view_frames + 2`` frames, whose median is the grade of the floor in view
+    (module docstring), frames."""
+
+    grade_lag: float = 0.5
+    """How far behind the camera a fit is read as the grade under it: this share of the blocks' mean
+    apparent distance ahead (1.6 eye heights at the default view). Measured over the 31 ramp cases
+    above by the oracle's map (perfect closures over the VO), mean and worst x the VO: no lag 0.252 and
+    0.61, 0.5 0.238 and 0.56, 1.0 0.235 and 0.58 (README, "What changed in the seventh release")."""
+
+    grade_residual: float = 0.12
+    """A fit is kept when its root mean square residual in ``sqrt(shift)`` is at most this share of its
+    intercept (dimensionless): a view that straddles a ramp's foot or top fits no one line. Measured as
+    ``grade_lag``: 0.06 0.235 and 0.57, 0.12 0.238 and 0.56, unlimited 0.233 and 0.56."""
+
+    max_grade: float = 0.25
+    """Largest grade believed, rise per unit of run (the nearest block's correction ``(1 + s zeta)`` must
+    stay well above 0 for a descent)."""
+
+    history_frames: int = 64
+    """Frames of fits kept for ``grade_lag`` (64 cover the lag at 0.035 m a frame at a 1.4 m eye height;
+    slower, or when a run starts on a ramp, the oldest fits kept stand in)."""
 
     highpass_sigma: float = 4.0
     """Gaussian subtracted from both top views before matching, sigma in cells."""
@@ -154,16 +205,17 @@ class GroundPlaneParams:
     gates) would want rescaling."""
 
     def __post_init__(self) -> None:
-        for name in ("half_width", "cell", "max_step", "highpass_sigma", "jump_rel", "scale"):
+        for name in ("half_width", "cell", "max_step", "highpass_sigma", "jump_rel", "scale", "grade_residual",
+                     "max_grade"):
             object.__setattr__(self, name, _check_number(name, getattr(self, name), 0.0))
         cap = self.turn_cap_deg
         if isinstance(cap, bool) or not isinstance(cap, (int, float, np.integer, np.floating)) or not cap >= 0:
             raise ValueError(f"ground.turn_cap_deg must be a number >= 0 (inf: never), got {cap!r}")  # noqa: TRY004
         object.__setattr__(self, "turn_cap_deg", float(cap))
-        for name in ("back_step", "jump_abs", "min_contrast"):
+        for name in ("back_step", "jump_abs", "min_contrast", "grade_lag"):
             object.__setattr__(self, name, _check_number(name, getattr(self, name), 0.0, inclusive=True))
         object.__setattr__(self, "blocks", _check_int("blocks", self.blocks, 2))
-        for name in ("level_blocks", "slope_frames", "jump_frames", "ratio_frames"):
+        for name in ("level_blocks", "slope_frames", "view_frames", "jump_frames", "ratio_frames", "history_frames"):
             object.__setattr__(self, name, _check_int(name, getattr(self, name), 1))
         if self.level_blocks > self.blocks:
             raise ValueError(f"ground.level_blocks must be <= ground.blocks ({self.blocks}), got {self.level_blocks}")
@@ -221,8 +273,11 @@ class GroundPlaneState:
     """Level frames in a row whose step was not believed."""
     pairs: tuple[tuple[float, float], ...]
     """(step, NeuroSLAM translation) of the last ``ratio_frames`` believed level frames."""
-    slopes: tuple[float, ...]
-    """The current ramp's fitted grades, the last ``slope_frames``; empty on level floor."""
+    travelled: float
+    """Steps summed since the first frame, eye heights."""
+    fits: tuple[tuple[float, float], ...]
+    """(``travelled`` when made, fitted grade or NaN when no fit was kept) of the last ``history_frames``
+    frames with a believed floor."""
 
 
 @dataclass(frozen=True)
@@ -236,7 +291,9 @@ class GroundStep:
     ``"turn"`` (believed, but capped in a turn by NeuroSLAM's translation converted), ``"profile"`` (not
     believed: NeuroSLAM's translation converted), ``"first"`` (no previous frame)."""
     grade: float
-    """Grade used, rise per metre (0 on level floor)."""
+    """Grade under the camera, rise per unit of run (0 on level floor)."""
+    rise: float
+    """Height change, eye heights: ``step x grade`` (0 on level floor)."""
 
 
 def build_ground(params: GroundPlaneParams, image_shape: tuple[int, int], focal: float) -> GroundPlaneKernels:
@@ -275,7 +332,7 @@ def _pixel_maps(focal: float, cx: float, cy: float, lateral: np.ndarray, forward
 
 def init_ground() -> GroundPlaneState:
     """The state before the first frame."""
-    return GroundPlaneState(prev_image=None, step=None, misses=0, pairs=(), slopes=())
+    return GroundPlaneState(prev_image=None, step=None, misses=0, pairs=(), travelled=0.0, fits=())
 
 
 def top_view(kernels: GroundPlaneKernels, image: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
@@ -321,15 +378,51 @@ def block_shifts(kernels: GroundPlaneKernels, cur: np.ndarray, prev: np.ndarray)
     return _minimum(scores, lo) * kernels.params.cell, per, contrast
 
 
-def _grade(per: np.ndarray, centres: np.ndarray) -> float | None:
-    """The grade of the line ``sqrt(shift) = c0 (1 + s zeta)`` through the blocks' shifts (None with fewer than
-    two forward shifts)."""
-    ok = per > 0.0
-    if np.count_nonzero(ok) < 2:
-        return None
-    a = np.column_stack([np.ones(np.count_nonzero(ok)), centres[ok]])
-    (c0, c1), *_ = np.linalg.lstsq(a, np.sqrt(per[ok]), rcond=None)
-    return float(c1 / c0) if c0 > 0 else None
+def _grade(per: np.ndarray, centres: np.ndarray, max_residual: float) -> float:
+    """The grade of the line ``sqrt(shift) = c0 (1 + s zeta)`` through every block's shift, or NaN when a
+    block has no forward shift or the line's residual exceeds ``max_residual`` of ``c0``."""
+    if not bool(np.all(per > 0.0)):
+        return math.nan
+    y = np.sqrt(per)
+    x = centres - centres.mean()
+    c1 = float(x @ (y - y.mean())) / float(x @ x)
+    c0 = float(y.mean()) - c1 * float(centres.mean())
+    if c0 <= 0.0:
+        return math.nan
+    residual = math.sqrt(float(np.mean((y - c0 - c1 * centres) ** 2)))
+    return c1 / c0 if residual <= max_residual * c0 else math.nan
+
+
+def _median(values: list[float]) -> float:
+    """The median (0 of nothing), as ``np.median`` gives it, without its cost on a handful of numbers."""
+    if not values:
+        return 0.0
+    s, m = sorted(values), len(values) // 2
+    return float(s[m]) if len(values) % 2 else (s[m - 1] + s[m]) / 2.0
+
+
+def _held(grade: float, mode: int, largest: float) -> float:
+    """``grade`` held to the ramp mode's sign (1 climbs, 2 descends) and to ``largest``."""
+    return min(max(grade, 0.0), largest) if mode == 1 else max(min(grade, 0.0), -largest)
+
+
+def _grades(kernels: GroundPlaneKernels, fits: tuple[tuple[float, float], ...], travelled: float, mode: int
+            ) -> tuple[float, float]:
+    """(the grade under the camera, the grade in view) for ramp mode ``mode`` (module docstring)."""
+    p = kernels.params
+    lag = p.grade_lag * float(kernels.centres.mean())
+    sign = 1.0 if mode == 1 else -1.0
+    # A climb's floor does not fall (nor a descent's rise): such a fit reads the floor tilting under a
+    # level camera at the ramp's foot or top, not a grade, and is left out rather than read as level.
+    fits = tuple((d, g if g * sign >= 0.0 else math.nan) for d, g in fits)
+    kept = [(d, g) for d, g in fits if not math.isnan(g)]
+    behind = [g for d, g in kept if d <= travelled - lag]
+    if not behind:  # a run that starts on a ramp, or a crawl: the oldest fits are the nearest at hand
+        behind = [g for _d, g in kept[: p.slope_frames]]
+    camera = _median(behind[-p.slope_frames:])
+    recent = [g for _d, g in fits[-(p.view_frames + 2):] if not math.isnan(g)][-p.view_frames:]
+    view = _median(recent) if recent else camera  # no line in view of late: the floor is one plane
+    return _held(camera, mode, p.max_grade), _held(view, mode, p.max_grade)
 
 
 def ground_step(kernels: GroundPlaneKernels, state: GroundPlaneState, image: np.ndarray, yaw_rad: float,
@@ -340,33 +433,38 @@ def ground_step(kernels: GroundPlaneKernels, state: GroundPlaneState, image: np.
     p = kernels.params
     pixels = np.asarray(image, dtype=np.float32)
     if state.prev_image is None:
-        return (GroundPlaneState(pixels, state.step, state.misses, state.pairs, ()),
-                GroundStep(step=0.0, source="first", grade=0.0))
+        return (GroundPlaneState(pixels, state.step, state.misses, state.pairs, state.travelled, state.fits),
+                GroundStep(step=0.0, source="first", grade=0.0, rise=0.0))
     cur, prev = top_view(kernels, pixels), top_view(kernels, state.prev_image, yaw_rad)
     level, per, contrast = block_shifts(kernels, cur, prev)
     total = sum(t for _s, t in state.pairs)
     # NeuroSLAM's translation in eye heights (its own map units over scale before any floor was believed).
     converted = float(profile_trans) * (sum(s for s, _t in state.pairs) / total if total > 0 else 1.0 / p.scale)
-    if contrast < p.min_contrast:
-        return (GroundPlaneState(pixels, state.step, state.misses, state.pairs, state.slopes),
-                GroundStep(step=converted, source="profile", grade=0.0))
+    believed_floor = contrast >= p.min_contrast
+    fit = _grade(per, kernels.centres, p.grade_residual) if believed_floor else math.nan
+    fits = (state.fits + ((state.travelled, fit),))[-p.history_frames:]
+
+    def out(new_step: float, misses: int, pairs: tuple[tuple[float, float], ...], step: float, source: str,
+            grade: float = 0.0) -> tuple[GroundPlaneState, GroundStep]:
+        return (GroundPlaneState(pixels, new_step, misses, pairs, state.travelled + step, fits),
+                GroundStep(step=step, source=source, grade=grade, rise=step * grade))
 
     if mode != 0:
-        fit = _grade(per, kernels.centres)
-        slopes = (state.slopes + ((fit,) if fit is not None else ()))[-p.slope_frames:]
-        grade = float(np.median(slopes)) if slopes else 0.0
-        step = max(0.0, float(per[0]) / (1.0 + grade * float(kernels.centres[0])) ** 2)
-        return (GroundPlaneState(pixels, state.step, state.misses, state.pairs, slopes),
-                GroundStep(step=step, source="ramp", grade=grade))
+        camera, view = _grades(kernels, fits, state.travelled, mode)
+        if not believed_floor:
+            return out(state.step, state.misses, state.pairs, converted, "profile", camera)
+        z0 = float(kernels.centres[0])
+        step = max(0.0, float(per[0]) / ((1.0 + camera * z0) * (1.0 + view * z0)))
+        return out(state.step, state.misses, state.pairs, step, "ramp", camera)
+    if not believed_floor:
+        return out(state.step, state.misses, state.pairs, converted, "profile")
 
     level = max(0.0, level)
     last = state.step
     believed = last is None or abs(level - last) <= p.jump_abs + p.jump_rel * last or state.misses >= p.jump_frames
     if believed:
         pairs = (state.pairs + ((level, float(profile_trans)),))[-p.ratio_frames:]
-        new = GroundPlaneState(pixels, level, 0, pairs, ())
         if total > 0 and abs(math.degrees(yaw_rad)) > p.turn_cap_deg and converted < level:
-            return new, GroundStep(step=converted, source="turn", grade=0.0)
-        return new, GroundStep(step=level, source="floor", grade=0.0)
-    return (GroundPlaneState(pixels, state.step, state.misses + 1, state.pairs, ()),
-            GroundStep(step=converted, source="profile", grade=0.0))
+            return out(level, 0, pairs, converted, "turn")
+        return out(level, 0, pairs, level, "floor")
+    return out(state.step, state.misses + 1, state.pairs, converted, "profile")

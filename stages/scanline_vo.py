@@ -25,7 +25,9 @@ the full ``imresize`` to a few 1e-15; they differ from it only by summation orde
 
 Translation. By default (``trans_source="ground"``) it is the floor's step, from ``stages.ground_plane``
 (NeuroSLAM's score-times-gain stands in where the floor cannot be believed); ``"profile"`` is NeuroSLAM's
-rule alone, and the only one the exactness above speaks of.
+rule alone, and the only one the exactness above speaks of. The height in the ramp modes follows it
+(``height_source``): with the floor's translation it is the floor's rise (the step times the grade under
+the camera, ``stages.ground_plane``), in the same units; with NeuroSLAM's, NeuroSLAM's row-profile rule.
 
 No file I/O, no framework imports.
 """
@@ -61,6 +63,7 @@ __all__ = [
 _INITIAL_MIN_SCORE = 1e6
 _TIE_BREAKS = ("first", "last")
 _TRANS_SOURCES = ("profile", "ground")
+_HEIGHT_SOURCES = ("profile", "floor")
 _PRECISIONS = {"float32": np.dtype(np.float32), "float64": np.dtype(np.float64)}
 
 
@@ -154,6 +157,15 @@ class ScanlineVoParams:
     carpark routes 0.66 on the straights, 1.2 in the turns, 17 % apart between two decks); the floor's do
     not (README, "What changed in the fifth release"). For a camera that is not carried level over a
     floor (hand-held, as tum_fr1_rpy), use ``"profile"``."""
+
+    height_source: str | None = None
+    """Where the height change in the ramp modes comes from: ``"floor"``, the floor's rise (the step
+    times the grade under the camera, ``stages.ground_plane``; needs ``trans_source="ground"``), in the
+    translation's units; ``"profile"``, NeuroSLAM's row-profile match (``height_scale`` x its score),
+    whose gain follows the texture (on our carpark routes it read climbs 0.80-1.12 x and descents
+    0.49-1.98 x their rise, so a map returning to a deck could find it 4 units off); None: ``"floor"``
+    with the floor's translation, else ``"profile"``. The row-profile match is reported either way
+    (``height_offset``, ``height_score``)."""
 
     ground: gp.GroundPlaneParams = gp.GroundPlaneParams()
     """The floor's top view and the rules for believing its step, used when ``trans_source`` is
@@ -316,6 +328,10 @@ class ScanlineVoParams:
             raise ValueError(f"trans_source must be one of {_TRANS_SOURCES}, got {self.trans_source!r}")
         if not isinstance(self.ground, gp.GroundPlaneParams):
             raise ValueError(f"ground must be a table of ground-plane parameters, got {self.ground!r}")  # noqa: TRY004
+        if self.height_source is not None and self.height_source not in _HEIGHT_SOURCES:
+            raise ValueError(f"height_source must be one of {_HEIGHT_SOURCES} or unset, got {self.height_source!r}")
+        if self.height_source == "floor" and self.trans_source != "ground":
+            raise ValueError("height_source='floor' needs the floor's translation (trans_source='ground')")
         if self.trans_source == "ground" and self.trans_band is not None:
             raise ValueError("trans_band and trans_source='ground' both choose where the translation comes from; "
                              "set one")
@@ -882,12 +898,14 @@ def step(
     if not trans_accepted:
         trans_v = state.prev_trans_v
     # The profile's value keeps its own hold rule (the state's memory); the ground's replaces the output.
-    out_trans, ground = trans_v, None
+    out_trans, ground, floor_height = trans_v, None, None
     if kernels.ground is not None:
         assert state.ground is not None
         ground, g = gp.ground_step(kernels.ground, state.ground, image, math.radians(yaw_deg), mode, trans_v)
         out_trans = p.init_trans_v if g.source == "first" else p.ground.scale * g.step
         trans_accepted = g.source in ("floor", "ramp", "turn")
+        if p.height_source != "profile":
+            floor_height = p.ground.scale * g.rise
 
     # ---- height: row profile after dropping the columns the raw yaw offset slid out ----
     if kernels.same_crop:
@@ -901,7 +919,9 @@ def step(
     if height_offset < 0:
         height_score = -height_score
 
-    if mode == 0:
+    if floor_height is not None:
+        height_v = floor_height  # 0 on level floor and on the first frame (stages.ground_plane)
+    elif mode == 0:
         # Spec, mode 0: the code computes 5*hScore for hOff > 3 and overwrites it with 0.
         height_v = 0.0
     elif mode == 1:

@@ -40,7 +40,9 @@ class VoStage:
     name: ClassVar[str] = "vo"
     # 2: the translation defaults to the floor's (trans_source="ground"); a version-1 recording's params
     # have no trans_source, so replaying one takes the new default unless --set vo.trans_source=profile.
-    VERSION: ClassVar[int] = 2
+    # 3: on ramps the floor's step takes the grade under the camera and the grade in view, and the height
+    # is the floor's rise (height_source="profile" keeps NeuroSLAM's height; the ramp step is new either way).
+    VERSION: ClassVar[int] = 3
     Params: ClassVar[type] = svo.ScanlineVoParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(topics.CAMERA_IMAGE, CompressedImage),)
     outputs: ClassVar[tuple[Port, ...]] = (Port(ODOMETRY_TOPIC, VoOdometry), Port(POSE_TOPIC, PoseInFrame))

@@ -32,7 +32,7 @@ def test_inspect_shows_channels_stages_provenance(kitti_run: Path, kitti_dir: Pa
     last = float((kitti_dir / "times.txt").read_text().split()[-1])  # 16.533760 s on kitti07_f160
     assert re.search(rf"/vo/odometry\s+pipeline\.VoOdometry\s+160 msgs\s+0\.000000 \.\. {last:.6f} s", out), out
     assert "complete" in out.splitlines()[0] and "(inherited)" in out
-    assert "vo v2" in out and "fov_deg = 75.0" in out
+    assert "vo v3" in out and "fov_deg = 75.0" in out
     for section in ("run:", "parent:", "source:", "attachments:", "config.json"):
         assert section in out
 

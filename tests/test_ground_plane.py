@@ -96,7 +96,8 @@ def _frame_at(pos: np.ndarray, yaw: float) -> np.ndarray:
 
 def test_a_ramp_seen_by_a_level_camera_reads_its_grade_and_step() -> None:
     # A 13 % ramp, 0.2 eye heights per frame: the flat view reads the nearest block's shift about 1.7 x
-    # long (1 + s zeta)^2; in a ramp mode the grade is fitted and taken out.
+    # long (1 + s zeta)^2; in a ramp mode the grade is fitted and taken out, and the rise is the step
+    # times the grade. The run starts on the ramp, so the grade under the camera is the first fits'.
     v, s = 0.2, 0.13
     frames = [_frame(v * i, grade=s) for i in range(8)]
     flat = _run(frames)[1:]
@@ -105,9 +106,13 @@ def test_a_ramp_seen_by_a_level_camera_reads_its_grade_and_step() -> None:
     assert all(r.source == "ramp" for r in ramp)
     assert np.median([r.grade for r in ramp]) == pytest.approx(s, abs=0.02)
     np.testing.assert_allclose([r.step for r in ramp], v, rtol=0.08)
+    np.testing.assert_allclose([r.rise for r in ramp], v * s, rtol=0.2)
     down = _run([_frame(v * i, grade=-s) for i in range(8)], modes=[2] * 8)[1:]
     assert np.median([r.grade for r in down]) == pytest.approx(-s, abs=0.02)
     np.testing.assert_allclose([r.step for r in down], v, rtol=0.08)
+    np.testing.assert_allclose([r.rise for r in down], -v * s, rtol=0.2)
+    # On level floor nothing rises, whatever the fits read.
+    assert all(f.rise == 0.0 and f.grade == 0.0 for f in flat)
 
 
 def test_a_jump_is_not_believed_until_it_lasts() -> None:
@@ -220,10 +225,39 @@ def test_a_rendered_carpark_deck_reads_steady_in_eye_heights() -> None:
 
 
 def test_a_rendered_ramp_reads_nearer_its_length_with_the_grade() -> None:
-    # The climb (frames 381-480 are the preset's ramp mode): the flat view reads a level camera's ramp
-    # about twice as long (measured 2.07 x); with the grade fitted, 1.11 x.
+    # The climb (frames 381-480 are the preset's ramp mode), the VO started on it: the flat view reads a
+    # level camera's ramp about twice as long (measured 1.93 x); with the grade fitted, 1.14 x.
     frames = range(400, 461)
     with_grade, _p, truth = _rendered_steps(frames, (381, 480, 1141, 1240))
     flat, _p, _t = _rendered_steps(frames, ())
     assert flat.sum() / truth.sum() > 1.8
     assert abs(with_grade.sum() / truth.sum() - 1.0) < 0.2
+
+
+def _rendered_rise(frames: range, key_points: tuple[int, ...], source: str) -> tuple[float, float]:
+    """(the VO's height change summed over ``frames`` in eye heights, the truth's) on the carpark route
+    (seed 2), the VO started 40 frames before so that the floor's fits behind the camera exist."""
+    seq, ren = _carpark()
+    p = svo.ScanlineVoParams(key_points=key_points, height_source=source)
+    k = svo.build_kernels(p, (seq.camera.height, seq.camera.width))
+    state, rise = svo.init_state(k), 0.0
+    for i in range(frames.start - 40, frames.stop):
+        state, r = svo.step(k, state, ren.render(seq.pose(i), int(seq.noise_index[i])), i)
+        rise += r.height_v / p.ground.scale if i in frames else 0.0
+    return rise, float(seq.route.z[frames.stop - 1] - seq.route.z[frames.start - 1]) / 1.4
+
+
+def test_a_rendered_climb_and_descent_rise_as_far_in_the_floors_units() -> None:
+    # The carpark's ramp windows (3 m, 2.14 eye heights each way). The floor's rise: climb 0.90 x, descent
+    # 1.05 x (over 31 route, seed and speed cases 0.88-1.02 x and 0.94-1.37 x). NeuroSLAM's row profile
+    # reads 0.97 x and 0.53 x here, its gain following the texture, so it comes back to the first deck
+    # 0.9 eye heights (1.3 m) above it; the floor, 0.33 below.
+    kp = (381, 480, 1141, 1240)
+    up, up_true = _rendered_rise(range(381, 480), kp, "floor")
+    down, down_true = _rendered_rise(range(1141, 1240), kp, "floor")
+    assert up_true == pytest.approx(3.0 / 1.4, rel=0.01) and down_true == pytest.approx(-3.0 / 1.4, rel=0.01)
+    assert 0.85 < up / up_true < 1.05 and 0.9 < down / down_true < 1.15
+    assert abs(up + down) < 0.2 * up_true  # back on the first deck within 0.6 m
+    p_up, _t = _rendered_rise(range(381, 480), kp, "profile")
+    p_down, _t = _rendered_rise(range(1141, 1240), kp, "profile")
+    assert abs(p_up + p_down) > 2 * abs(up + down)

@@ -37,7 +37,7 @@ def test_run_writes_outputs_provenance_and_layers_on_its_parent(kitti_rec: Path,
     assert rec.channels["/vo/odometry"].message_count == 160
     assert rec.metadata["pipeline.parent"]["sha256"] == Recording(kitti_rec).sha256()
     stage = rec.metadata["pipeline.stage.vo"]
-    assert stage["version"] == "2" and json.loads(stage["params"])["fov_deg"] == 75.0
+    assert stage["version"] == "3" and json.loads(stage["params"])["fov_deg"] == 75.0
     assert rec.metadata["pipeline.source"] == Recording(kitti_rec).metadata["pipeline.source"]
     config = json.loads(next(a.data for a in rec.attachments() if a.name == "config.json"))
     assert config["vo"]["fov_deg"] == 75.0
@@ -157,7 +157,7 @@ def test_truncated_recording_is_recovered(kitti_run: Path, tmp_path: Path, keep:
     assert m, err
     recovered, last = int(m.group(1)), int(m.group(2))
     assert 0 < recovered < 5 * 160 and 0 < last < 159
-    assert "partial" in stdout.splitlines()[0] and "pipeline.stage.vo" not in stdout and "vo v2" in stdout
+    assert "partial" in stdout.splitlines()[0] and "pipeline.stage.vo" not in stdout and "vo v3" in stdout
     out = tmp_path / "replayed.mcap"
     code, stdout, err = _cli("replay", "--stage", "vo", str(cut), "-o", str(out))
     assert code == 0, err
