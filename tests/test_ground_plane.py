@@ -178,6 +178,16 @@ def test_ground_parameters_are_checked() -> None:
         svo.ScanlineVoParams(trans_source="ground", trans_band=(0.25, 0.75))
     with pytest.raises(ValueError, match="trans_source must be one of"):
         svo.ScanlineVoParams(trans_source="floor")
+    with pytest.raises(ValueError, match="height_source must be one of"):
+        svo.ScanlineVoParams(height_source="ground")
+    with pytest.raises(ValueError, match="height_source='floor' needs the floor's translation"):
+        svo.ScanlineVoParams(trans_source="profile", height_source="floor")
+    with pytest.raises(ValueError, match="ground.grade_lag must be >= 0"):
+        gp.GroundPlaneParams(grade_lag=-0.1)
+    with pytest.raises(ValueError, match="ground.view_frames"):
+        gp.GroundPlaneParams(view_frames=0)
+    with pytest.raises(ValueError, match="ground.max_grade must be > 0"):
+        gp.GroundPlaneParams(max_grade=0.0)
     # From a config: --set vo.trans_source=ground --set vo.ground.scale=1.5
     p = config.build_params(svo.ScanlineVoParams, "vo", {"trans_source": "ground", "ground.scale": "1.5"})
     assert p.ground.scale == 1.5 and p.ground.blocks == 4 and gp.GroundPlaneParams().scale == 2.0
