@@ -259,6 +259,8 @@ class GroundPlaneKernels:
     level_maps: tuple[np.ndarray, np.ndarray]
     """``cv2.remap``'s (x, y) pixel maps of the unturned grid: every frame's own view uses them, and so
     does the previous frame's when the VO reads no turn."""
+    ramps: bool
+    """Whether any frame may be in a ramp mode: without, no grade is fitted (only ramps read the fits)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,10 +298,12 @@ class GroundStep:
     """Height change, eye heights: ``step x grade`` (0 on level floor)."""
 
 
-def build_ground(params: GroundPlaneParams, image_shape: tuple[int, int], focal: float) -> GroundPlaneKernels:
+def build_ground(params: GroundPlaneParams, image_shape: tuple[int, int], focal: float, ramps: bool = True
+                 ) -> GroundPlaneKernels:
     """The top view's grid for images of ``image_shape`` = (rows, cols) whose focal length is ``focal``
-    pixels (principal point at the centre). Raises ValueError when the image's bottom row does not reach
-    the near end (the view would sample outside the frame)."""
+    pixels (principal point at the centre); ``ramps`` False when no frame will be in a ramp mode (no
+    ``vo.key_points``), which spares every frame its grade fit. Raises ValueError when the image's bottom
+    row does not reach the near end (the view would sample outside the frame)."""
     rows, cols = (int(v) for v in image_shape)
     if not (math.isfinite(focal) and focal > 0.0):
         raise ValueError(f"the ground translation needs a focal length > 0 pixels, got {focal}")
@@ -321,7 +325,7 @@ def build_ground(params: GroundPlaneParams, image_shape: tuple[int, int], focal:
     centres = near + p.cell * 0.5 * (edges[:-1] + edges[1:] - 1)
     return GroundPlaneKernels(params=p, focal=focal, cx=cx, cy=cy, lateral=lat, forward=fwd, edges=edges,
                               centres=centres, low=int(low), high=int(high),
-                              level_maps=_pixel_maps(focal, cx, cy, lat, fwd))
+                              level_maps=_pixel_maps(focal, cx, cy, lat, fwd), ramps=bool(ramps))
 
 
 def _pixel_maps(focal: float, cx: float, cy: float, lateral: np.ndarray, forward: np.ndarray
@@ -441,8 +445,11 @@ def ground_step(kernels: GroundPlaneKernels, state: GroundPlaneState, image: np.
     # NeuroSLAM's translation in eye heights (its own map units over scale before any floor was believed).
     converted = float(profile_trans) * (sum(s for s, _t in state.pairs) / total if total > 0 else 1.0 / p.scale)
     believed_floor = contrast >= p.min_contrast
-    fit = _grade(per, kernels.centres, p.grade_residual) if believed_floor else math.nan
-    fits = (state.fits + ((state.travelled, fit),))[-p.history_frames:]
+    if kernels.ramps:
+        fit = _grade(per, kernels.centres, p.grade_residual) if believed_floor else math.nan
+        fits = (state.fits + ((state.travelled, fit),))[-p.history_frames:]
+    else:
+        fits = state.fits
 
     def out(new_step: float, misses: int, pairs: tuple[tuple[float, float], ...], step: float, source: str,
             grade: float = 0.0) -> tuple[GroundPlaneState, GroundStep]:

@@ -744,7 +744,8 @@ def build_kernels(params: ScanlineVoParams, image_shape: tuple[int, int]) -> Sca
     if params.trans_source == "ground":
         # The yaw columns span fov_deg (its definition), so they set the focal length.
         ground = gp.build_ground(params.ground, (rows, cols),
-                                 0.5 * (yc1 - yc0) / math.tan(math.radians(params.fov_deg) / 2.0))
+                                 0.5 * (yc1 - yc0) / math.tan(math.radians(params.fov_deg) / 2.0),
+                                 ramps=bool(params.key_points))
     return ScanlineVoKernels(
         params=params,
         image_shape=(rows, cols),

@@ -271,3 +271,21 @@ def test_a_rendered_climb_and_descent_rise_as_far_in_the_floors_units() -> None:
     p_up, _t = _rendered_rise(range(381, 480), kp, "profile")
     p_down, _t = _rendered_rise(range(1141, 1240), kp, "profile")
     assert abs(p_up + p_down) > 2 * abs(up + down)
+
+
+def test_without_ramp_modes_no_grade_is_fitted_and_the_steps_are_the_same() -> None:
+    # A VO without key_points never enters a ramp mode, so its kernels skip the per-frame grade fit; the
+    # level steps must not change for it.
+    assert svo.build_kernels(svo.ScanlineVoParams(), (H, W)).ground.ramps is False
+    assert svo.build_kernels(svo.ScanlineVoParams(key_points=(1, 3, 5, 7)), (H, W)).ground.ramps is True
+    frames = [_frame(0.1 * i, grade=0.05 * (i > 3)) for i in range(8)]
+    out = {}
+    for ramps in (True, False):
+        k = gp.build_ground(gp.GroundPlaneParams(), (H, W), FOCAL, ramps=ramps)
+        state, steps = gp.init_ground(), []
+        for img in frames:
+            state, s = gp.ground_step(k, state, img, 0.0, 0, 0.5)
+            steps.append((s.step, s.source))
+        out[ramps] = (steps, state.fits)
+    assert out[True][0] == out[False][0]
+    assert len(out[True][1]) == len(frames) - 1 and out[False][1] == ()
