@@ -371,9 +371,14 @@ def block_shifts(kernels: GroundPlaneKernels, cur: np.ndarray, prev: np.ndarray)
     lo, hi, e = kernels.low, kernels.high, kernels.edges
     a, b = int(e[0]), int(e[-1])
     here = cur[a:b]
-    # Mean absolute difference of each compared row against the previous view's row `shift` further on,
-    # one contiguous slice per shift; then summed per block.
-    diff = np.stack([np.abs(prev[a + k : b + k] - here).mean(axis=1) for k in range(-lo, hi + 1)])
+    # Mean absolute difference of each compared row against the previous view's row `shift` further on:
+    # every shift's rows at once through a strided view of the previous view (no copy), each row's mean
+    # the same pairwise sum over its cells as one slice per shift gives; then summed per block.
+    rows = prev[a - lo : b + hi]
+    stride_row, stride_col = rows.strides
+    shifted = np.lib.stride_tricks.as_strided(rows, (lo + hi + 1, b - a, rows.shape[1]),
+                                              (stride_row, stride_row, stride_col), writeable=False)
+    diff = np.abs(shifted - here).mean(axis=2)
     sums = np.add.reduceat(diff, e[:-1] - a, axis=1)  # (shifts, blocks)
     per = np.array([_minimum(sums[:, b], lo) for b in range(sums.shape[1])]) * kernels.params.cell
     scores = sums[:, : kernels.params.level_blocks].sum(axis=1)

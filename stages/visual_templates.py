@@ -14,9 +14,11 @@ templates (39 slice comparisons each), so its cost is about 25 ms plus 0.28 ms p
 "Cost"). Here the normalisation is one windowed reduction over all pixels, and the matching runs once
 per shift over a block of templates at a time (the templates are stacked in one preallocated array
 grown by doubling), so there is no Python loop per pixel or per template. The matching first scores
-every template in float32 (half the memory traffic), brackets each score with a rigorous rounding
-bound, and re-scores in float64 only the templates that can still be the winner, so the result is
-bit for bit the literal float64 loop's (``best_match``). ``benchmarks/vt_speed.py`` has the figures.
+every template in float32 (OpenCV's fused absolute difference over whole shifted views,
+``_screen_sums``), brackets each score with a rigorous rounding bound, and re-scores in float64 only the
+templates that can still be the winner (mostly one or two, gathered at every overlap at once), so the
+result is bit for bit the literal float64 loop's (``best_match``). ``benchmarks/vt_speed.py`` has the
+figures.
 
 Besides the best template, a match reports the other templates that score below the threshold too
 (``alternates``): NeuroSLAM keeps only the best, and nothing here depends on them, but where a view
@@ -32,6 +34,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
+import cv2
 import numpy as np
 
 from stages import scanline_vo as svo
@@ -70,6 +73,8 @@ _PORT_STD_EPS = 1e-10
 # Templates compared per block: a block's difference buffer (64 x 27 x 48 doubles, 660 kB) stays in
 # cache while the 39 shifts run over it.
 _BLOCK = 64
+# At most this many templates, the exact pass gathers every overlap at once (``_window_sums``).
+_GATHERED = 8
 _PATCH_STDS = ("sample", "population")
 _PRECISIONS = ("float64", "float32")
 _SEARCHES = ("screened", "exact")
@@ -291,6 +296,24 @@ class VtKernels:
     overlap_cols: np.ndarray
     """Columns of the overlap of each candidate (cols - |dx|), float64."""
 
+    screen_index: np.ndarray
+    """(candidates, rows * cols) for the float32 screen (``_screen_sums``): per shift, the index into the
+    current image's flattened pixels of the pixel each template pixel is compared with, or rows * cols
+    (a zero appended to them) where the template pixel lies outside the overlap."""
+
+    outside_mask: np.ndarray
+    """(candidates, rows * cols) float64: 1 where a template pixel lies outside the candidate's overlap."""
+
+    overlap_cur: np.ndarray
+    """Every candidate's overlap in turn, row by row: the current image's flat pixel indices (for
+    ``_window_sums`` on a few templates)."""
+
+    overlap_template: np.ndarray
+    """The template's flat pixel indices paired with ``overlap_cur``."""
+
+    overlap_starts: np.ndarray
+    """(candidates + 1,) where each candidate's overlap starts in ``overlap_cur``, and the end."""
+
 
 class _Store:
     """Append-only buffers shared by successive states (grown by doubling).
@@ -300,13 +323,16 @@ class _Store:
     from an older state) copies the store first.
     """
 
-    __slots__ = ("cells", "desc", "filled", "l1", "templates", "templates32")
+    __slots__ = ("cells", "desc", "filled", "l1", "outside", "outside_mask", "templates", "templates32")
 
-    def __init__(self, capacity: int, shape: tuple[int, int]) -> None:
+    def __init__(self, capacity: int, shape: tuple[int, int], outside_mask: np.ndarray) -> None:
         self.desc = np.zeros((capacity, 2 * _BANDS * _FREQS), dtype=np.float64)  # for the screened search
         self.templates = np.zeros((capacity, *shape), dtype=np.float64)
         self.templates32 = np.zeros((capacity, *shape), dtype=np.float32)  # for best_match's screening
         self.l1 = np.zeros(capacity, dtype=np.float64)  # sum |template|, for best_match's bound
+        self.outside_mask = outside_mask
+        # sum |float32 template| outside each shift's overlap, for the screen (``_screen_sums``)
+        self.outside = np.zeros((capacity, outside_mask.shape[0]), dtype=np.float64)
         self.cells = np.zeros((capacity, 5), dtype=np.float64)
         self.filled = 0
 
@@ -314,13 +340,14 @@ class _Store:
         self.templates[row] = template
         self.templates32[row] = template
         self.l1[row] = np.abs(template).sum()
+        self.outside[row] = _outside_sums(self.outside_mask, self.templates32[row : row + 1])[0]
         self.desc[row] = describe(template)
         self.cells[row] = cells
         self.filled = row + 1
 
     def copy(self, rows: int, capacity: int) -> _Store:
-        new = _Store(capacity, self.templates.shape[1:])  # type: ignore[arg-type]
-        for name in ("templates", "templates32", "l1", "desc", "cells"):
+        new = _Store(capacity, self.templates.shape[1:], self.outside_mask)  # type: ignore[arg-type]
+        for name in ("templates", "templates32", "l1", "outside", "desc", "cells"):
             getattr(new, name)[:rows] = getattr(self, name)[:rows]
         new.filled = rows
         return new
@@ -440,6 +467,8 @@ def build_kernels(params: VisualTemplateParams, image_shape: tuple[int, int]) ->
     r0, r1 = crop_rows = svo.crop_range("crop_rows", params.crop_rows, rows, "height")
     c0, c1 = crop_cols = svo.crop_range("crop_cols", params.crop_cols, cols, "width")
     sy, sx = _shift_table(params.shift_y, params.shift_x)
+    index = _screen_index(params.resize, sy, sx)
+    inside = index < index.shape[1]
     return VtKernels(
         params=params,
         image_shape=(rows, cols),
@@ -451,7 +480,24 @@ def build_kernels(params: VisualTemplateParams, image_shape: tuple[int, int]) ->
         shift_x=_frozen(sx),
         overlap_rows=_frozen((params.resize[0] - np.abs(sy)).astype(np.float64)),
         overlap_cols=_frozen((params.resize[1] - np.abs(sx)).astype(np.float64)),
+        screen_index=_frozen(index),
+        outside_mask=_frozen((~inside).astype(np.float64)),
+        overlap_cur=_frozen(index[inside]),
+        overlap_template=_frozen(np.nonzero(inside)[1]),
+        overlap_starts=_frozen(np.concatenate([[0], np.cumsum(inside.sum(axis=1))])),
     )
+
+
+def _screen_index(shape: tuple[int, int], sy: np.ndarray, sx: np.ndarray) -> np.ndarray:
+    """``VtKernels.screen_index``: template pixel (y, x) meets the current image's (y + dy, x + dx)."""
+    rows, cols = shape
+    y, x = np.mgrid[0:rows, 0:cols]
+    index = np.full((len(sy), rows * cols), rows * cols, dtype=np.intp)
+    for j, (dy, dx) in enumerate(zip(sy.tolist(), sx.tolist(), strict=True)):
+        yy, xx = y + dy, x + dx
+        inside = ((yy >= 0) & (yy < rows) & (xx >= 0) & (xx < cols)).ravel()
+        index[j, inside] = (yy * cols + xx).ravel()[inside]
+    return index
 
 
 def init_state(kernels: VtKernels, capacity: int = 64) -> TemplateBank:
@@ -461,7 +507,7 @@ def init_state(kernels: VtKernels, capacity: int = 64) -> TemplateBank:
     empty.setflags(write=False)
     no_flags = np.zeros(0, dtype=bool)
     no_flags.setflags(write=False)
-    return TemplateBank(_Store(capacity, kernels.params.resize), 0, empty, no_flags, 0, 0)
+    return TemplateBank(_Store(capacity, kernels.params.resize, kernels.outside_mask), 0, empty, no_flags, 0, 0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -543,16 +589,26 @@ def patch_normalise(params: VisualTemplateParams, small: np.ndarray) -> np.ndarr
 
 
 def _window_sums(kernels: VtKernels, current: np.ndarray, templates: np.ndarray) -> np.ndarray:
-    """``sum|cur - template|`` over each candidate's overlap, shape (n, 39), in the arrays' dtype.
+    """``sum|cur - template|`` over each candidate's overlap, shape (n, 39), float64.
 
-    Each shift is one vectorised difference over a block of templates; the per-template sums run over
-    contiguous memory, so in float64 each is the same pairwise sum ``np.sum`` takes of the port's slice.
+    The per-template sums run over contiguous memory, in the overlap's row-major order, so each is the
+    same pairwise sum ``np.sum`` takes of the port's slice. A few templates (the screen's survivors,
+    mostly one or two) are gathered at every overlap at once, one difference and one sum per candidate;
+    more go shift by shift over blocks of templates, which stay in cache.
     """
     n = templates.shape[0]
     rows, cols = kernels.params.resize
     dtype = templates.dtype
-    block_size = _BLOCK if dtype == np.float64 else 2 * _BLOCK  # same bytes per block
     sums = np.empty((n, kernels.shift_y.shape[0]), dtype=dtype)
+    if n <= _GATHERED:
+        diff = np.subtract(current.ravel().take(kernels.overlap_cur),
+                           templates.reshape(n, rows * cols).take(kernels.overlap_template, axis=1))
+        np.abs(diff, out=diff)
+        e = kernels.overlap_starts.tolist()
+        for j in range(len(e) - 1):
+            np.add.reduce(diff[:, e[j] : e[j + 1]], axis=1, out=sums[:, j])
+        return sums
+    block_size = _BLOCK
     buf = np.empty(min(n, block_size) * rows * cols, dtype=dtype)
     for start in range(0, n, block_size):
         block = templates[start : start + block_size]
@@ -594,12 +650,40 @@ def match_templates(kernels: VtKernels, current: np.ndarray, templates: np.ndarr
     return best, index
 
 
+def _outside_sums(outside_mask: np.ndarray, templates32: np.ndarray) -> np.ndarray:
+    """(n, candidates) float64: each float32 template's ``sum |t|`` outside each candidate's overlap."""
+    flat = templates32.reshape(templates32.shape[0], -1)
+    return np.abs(flat).astype(np.float64) @ outside_mask.T
+
+
+def _screen_sums(kernels: VtKernels, current: np.ndarray, templates32: np.ndarray, outside: np.ndarray
+                 ) -> np.ndarray:
+    """(n, candidates) float64: ``_window_sums`` of the float32 images, to within the rounding bound below.
+
+    Each shift's view of the current image is gathered whole, zero outside the overlap, so one fused
+    absolute difference (OpenCV's, over every template at once) and one row sum per shift cover all
+    pixels; the zeros add each template's ``|t|`` outside the overlap, which ``outside`` (float64, from
+    ``_outside_sums``) takes back. About half the cost of the sliced difference on 40 templates, and
+    within the same bound: the extra terms are exact, and the bound holds for any summation order.
+    """
+    n = templates32.shape[0]
+    flat = np.ascontiguousarray(templates32.reshape(n, -1))
+    views = np.append(current.astype(np.float32).ravel(), np.float32(0.0))[kernels.screen_index]
+    sums = np.empty((kernels.screen_index.shape[0], n), dtype=np.float32)
+    tiled = np.empty_like(flat)
+    for j, view in enumerate(views):
+        tiled[:] = view
+        sums[j] = cv2.reduce(cv2.absdiff(tiled, flat), 1, cv2.REDUCE_SUM)[:, 0]
+    return sums.T.astype(np.float64) - outside
+
+
 # Screening in single precision. For one overlap of m terms, with a, b the float64 images and u = 2^-24:
 # rounding a and b to float32 and subtracting moves each |a - b| by at most (2u + u^2)(|a| + |b|), and
 # summing m terms in any order moves the sum by at most (m-1)u / (1 - (m-1)u) times the sum of the terms.
 # So |S32 - S64| <= 1.01 (m + 2) u (L1(a) + L1(b)) for m <= 1e4; the 1% covers the denominator, the
 # float64 sum's own error (below 1e-12 of the bound) and evaluating the bracket in double. L1 over the
-# whole images bounds L1 over any overlap.
+# whole images bounds L1 over any overlap. ``_screen_sums`` sums whole views (m = rows x cols terms, the
+# ones outside the overlap |0 - t| = |t| exactly) and subtracts those in float64, within the same bound.
 _U32 = 2.0**-24
 _SCREEN_MIN = 24  # fewer templates: the exact pass alone is cheaper than screening
 
@@ -635,21 +719,24 @@ class BankMatch:
 
 
 def search_bank(kernels: VtKernels, current: np.ndarray, templates: np.ndarray, templates32: np.ndarray,
-                l1: np.ndarray, below: float = -math.inf) -> BankMatch:
+                l1: np.ndarray, below: float = -math.inf, outside: np.ndarray | None = None) -> BankMatch:
     """The lowest-scoring template, and every other template scoring below ``below``, with the scores
     ``match_templates`` gives (bit for bit).
 
     A float32 pass brackets every template's best score within a rigorous rounding bound (comment
     above); only templates whose lower bound does not exceed the lowest upper bound (or ``below``) can
     be the winner, tie with it or score below ``below``, and only those are scored again in float64.
-    ``templates32`` and ``l1`` are the float32 copies and the L1 norms of ``templates``.
+    ``templates32`` and ``l1`` are the float32 copies and the L1 norms of ``templates``; ``outside`` their
+    ``_outside_sums`` (computed here when None; the bank keeps them).
     """
     n = templates.shape[0]
     rows, cols = kernels.params.resize
     if n < _SCREEN_MIN:
         candidates = np.arange(n)
     else:
-        approx = _window_sums(kernels, current.astype(np.float32), templates32).astype(np.float64)
+        if outside is None:
+            outside = _outside_sums(kernels.outside_mask, templates32)
+        approx = _screen_sums(kernels, current, templates32, outside)
         terms = rows * cols
         margin = 1.01 * (terms + 2) * _U32 * (float(np.abs(current).sum()) + l1) + 1e-300
         low = np.maximum(approx - margin[:, None], 0.0)
@@ -736,11 +823,11 @@ def step(kernels: VtKernels, state: TemplateBank, image: np.ndarray,
         if p.search == "screened" and n > p.screen + _PRIOR[1] - _PRIOR[0]:
             rows = screen_candidates(state.store.desc[:n], describe(current), p.screen, state.prev_id)
             m = search_bank(kernels, current, state.templates[rows], state.store.templates32[rows],
-                            state.store.l1[rows], below)
+                            state.store.l1[rows], below, state.store.outside[rows])
         else:  # the whole bank, as views (no copy)
             rows = np.arange(n)
             m = search_bank(kernels, current, state.templates, state.store.templates32[:n], state.store.l1[:n],
-                            below)
+                            below, state.store.outside[:n])
         k, best_score, j = int(rows[m.row]), m.score, m.shift_index
         alt_rows, alt_scores = rows[m.below_rows[: p.alternates]], m.below_scores[: p.alternates]
     else:

@@ -238,6 +238,47 @@ def test_screening_resolves_differences_below_float32_resolution() -> None:
     assert vtm.best_match(k, cur, templates, *_screen_inputs(templates)) == (want, scores[want], index[want])
 
 
+@pytest.mark.parametrize("n", [1, 2, 8, 9, 70])
+def test_exact_sums_are_the_literal_slices_bit_for_bit(n: int) -> None:
+    # Up to 8 templates the exact pass gathers every overlap at once; more go shift by shift in blocks
+    # of 64: both must be np.sum of the port's slice, bit for bit.
+    rng = np.random.default_rng(n)
+    cur, templates = rng.normal(0.0, 0.01, (27, 48)), rng.normal(0.0, 0.01, (n, 27, 48))
+    k = vtm.build_kernels(vtm.VisualTemplateParams(), (270, 480))
+    sums = vtm._window_sums(k, cur, templates)
+    for t in range(n):
+        for j, (dy, dx) in enumerate(zip(k.shift_y.tolist(), k.shift_x.tolist(), strict=True)):
+            h, w = 27 - abs(dy), 48 - abs(dx)
+            c, tm = (cur[dy:, dx:], templates[t, :h, :w]) if dy >= 0 else (cur[:h, :w], templates[t, -dy:, -dx:])
+            assert sums[t, j] == np.sum(np.abs(c - tm))
+
+
+def test_float32_screen_stays_within_its_rounding_bound() -> None:
+    # The screen's sums (whole shifted views, less each template's |t| outside the overlap) must stay
+    # within the bound search_bank brackets them by, or it could drop the true winner. Levels spanning
+    # four decades, and a template that nearly equals the view (its sums near 0, cancellation at worst).
+    rng = np.random.default_rng(11)
+    cur = rng.normal(0.0, 0.01, (27, 48)) * 10.0 ** rng.uniform(-2, 2, (27, 48))
+    templates = np.concatenate([cur[None] + 1e-9, rng.normal(0.0, 0.01, (40, 27, 48))])
+    k = vtm.build_kernels(vtm.VisualTemplateParams(), (270, 480))
+    t32 = templates.astype(np.float32)
+    approx = vtm._screen_sums(k, cur, t32, vtm._outside_sums(k.outside_mask, t32))
+    exact = vtm._window_sums(k, cur, templates)
+    l1 = np.abs(templates).sum(axis=(1, 2))
+    margin = 1.01 * (27 * 48 + 2) * 2.0**-24 * (np.abs(cur).sum() + l1)
+    assert np.all(np.abs(approx - exact) <= margin[:, None])
+    assert np.abs(approx - exact).max() > 0.0  # it is single precision: the bound is what makes it exact
+
+
+def test_the_bank_keeps_each_templates_outside_sums_through_growth() -> None:
+    k, s = _bank(capacity=1)
+    for i in range(5):  # capacity 1 -> 8: the store is copied three times
+        s, _ = vtm.step(k, s, textured(30 + i))
+    t32 = s.store.templates32[: s.count]
+    np.testing.assert_array_equal(s.store.outside[: s.count], vtm._outside_sums(k.outside_mask, t32))
+    assert np.all(s.store.outside[: s.count, 0] == 0.0) and np.all(s.store.outside[: s.count, 1:] > 0.0)
+
+
 @pytest.mark.parametrize(("dy", "dx"), [(0, 0), (2, 3), (3, 5), (-1, -4), (-3, -5)])
 def test_matching_finds_a_known_shift(dy: int, dx: int) -> None:
     rng = np.random.default_rng(7)
