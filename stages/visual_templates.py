@@ -555,12 +555,32 @@ def preprocess(kernels: VtKernels, image: np.ndarray) -> np.ndarray:
     return small
 
 
+def _patch_sums(padded: np.ndarray, shape: tuple[int, ...], patch: tuple[int, int],
+                mean: np.ndarray | None = None) -> np.ndarray:
+    """Every pixel's patch sum of ``padded`` (or, given ``mean``, of its squared deviations from it): a
+    row's offsets added left to right, then the rows top to bottom, the order in which ``sum(axis=(2, 3))``
+    of the strided window view adds them (bit for bit, at a third less cost: 25 shifted views, no 4-D
+    temporaries)."""
+    rows, cols = shape
+    total = None
+    for dy in range(patch[0]):
+        line = None
+        for dx in range(patch[1]):
+            view = padded[dy : dy + rows, dx : dx + cols]
+            if mean is not None:
+                view = np.square(view - mean)
+            line = view.copy() if line is None else np.add(line, view, out=line)
+        total = line if total is None else np.add(total, line, out=total)
+    assert total is not None
+    return total
+
+
 def patch_normalise(params: VisualTemplateParams, small: np.ndarray) -> np.ndarray:
     """``(pixel - mean(patch)) / std(patch) / 255`` over zero-padded patches (spec (b), steps 1-3).
 
-    All patches at once: a strided window view of the padded image gives every pixel's neighbourhood,
-    and the mean and spread are taken two-pass (mean first, then squared deviations), as ``np.std``
-    and MATLAB ``std2`` do. Box sums of x and x^2 would be cheaper but cancel badly on flat patches.
+    All patches at once: each of the patch's offsets is one shifted view of the padded image, and the
+    mean and spread are taken two-pass (mean first, then squared deviations), as ``np.std`` and MATLAB
+    ``std2`` do. Box sums of x and x^2 would be cheaper but cancel badly on flat patches.
     ``"sample"`` divides by the N-1 std (MATLAB) and maps a zero-spread patch to 0, where MATLAB
     would produce NaN; ``"population"`` divides by the N std plus 1e-10 (the port).
     """
@@ -568,11 +588,9 @@ def patch_normalise(params: VisualTemplateParams, small: np.ndarray) -> np.ndarr
     py, px = ky // 2, kx // 2
     padded = np.zeros((small.shape[0] + 2 * py, small.shape[1] + 2 * px), dtype=np.float64)
     padded[py : py + small.shape[0], px : px + small.shape[1]] = small
-    windows = np.lib.stride_tricks.sliding_window_view(padded, (ky, kx))
     n = ky * kx
-    mean = windows.sum(axis=(2, 3)) / n
-    dev = windows - mean[:, :, None, None]
-    ss = np.square(dev, out=dev).sum(axis=(2, 3))
+    mean = _patch_sums(padded, small.shape, (ky, kx)) / n
+    ss = _patch_sums(padded, small.shape, (ky, kx), mean)
     centred = small - mean
     if params.patch_std == "population":
         return centred / (np.sqrt(ss / n) + _PORT_STD_EPS) / 255.0
@@ -667,13 +685,15 @@ def _screen_sums(kernels: VtKernels, current: np.ndarray, templates32: np.ndarra
     within the same bound: the extra terms are exact, and the bound holds for any summation order.
     """
     n = templates32.shape[0]
-    flat = np.ascontiguousarray(templates32.reshape(n, -1))
     views = np.append(current.astype(np.float32).ravel(), np.float32(0.0))[kernels.screen_index]
     sums = np.empty((kernels.screen_index.shape[0], n), dtype=np.float32)
-    tiled = np.empty_like(flat)
-    for j, view in enumerate(views):
-        tiled[:] = view
-        sums[j] = cv2.reduce(cv2.absdiff(tiled, flat), 1, cv2.REDUCE_SUM)[:, 0]
+    tiled = np.empty((min(n, 2 * _BLOCK), views.shape[1]), dtype=np.float32)
+    for start in range(0, n, 2 * _BLOCK):  # blocks of templates whose views stay in cache
+        flat = np.ascontiguousarray(templates32[start : start + 2 * _BLOCK].reshape(-1, views.shape[1]))
+        tile = tiled[: flat.shape[0]]
+        for j, view in enumerate(views):
+            tile[:] = view
+            sums[j, start : start + flat.shape[0]] = cv2.reduce(cv2.absdiff(tile, flat), 1, cv2.REDUCE_SUM)[:, 0]
     return sums.T.astype(np.float64) - outside
 
 
