@@ -11,9 +11,9 @@ energy injected at the decoded pose stored with it.
 
 Speed. The port loops in Python over the 1296 pixels (two numpy reductions each) and over the
 templates (39 slice comparisons each), so its cost is about 25 ms plus 0.28 ms per template (spec (b)
-"Cost"). Here the normalisation is one windowed reduction over all pixels, and the matching runs once
-per shift over a block of templates at a time (the templates are stacked in one preallocated array
-grown by doubling), so there is no Python loop per pixel or per template. The matching first scores
+"Cost"). Here the normalisation adds one shifted view of the image per patch offset, and the matching
+runs once per shift over a block of templates at a time (the templates are stacked in one preallocated
+array grown by doubling), so there is no Python loop per pixel or per template. The matching first scores
 every template in float32 (OpenCV's fused absolute difference over whole shifted views,
 ``_screen_sums``), brackets each score with a rigorous rounding bound, and re-scores in float64 only the
 templates that can still be the winner (mostly one or two, gathered at every overlap at once), so the
