@@ -18,8 +18,9 @@ Matching, two modes:
 Verification (``verify=true``, the default; README, "expmap"). A candidate within ``near_xy`` of the map's
 pose (``near_xy_cells`` without ``/vt/match``) is re-entered at once (of several, the nearest the template
 fitted about as well as it fits this view, ``near_fit``); where the template has none, so is
-an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). A far
-one (only with ``/vt/match``, unless ``cells_far``: cell states alone never close from afar) must be a node
+an earlier visit's near node of one of ``/vt/match``'s alternate templates (``near_alternates``). Without
+``/vt/match`` only the visit in progress's own nodes are (unless ``cells_far``: cell states alone close no
+loop, near or far). A far one (only with ``/vt/match``, unless ``cells_far``) must be a node
 whose view the template fitted about as well as it fits the view now (``fit_ratio``: ``vt`` reuses a
 template wherever a view repeats, and a much better fit singles out the template's own place), on the
 same deck (``height_gate`` plus ``height_rate`` per unit climbed since it was made), old enough (``min_loop``) and
@@ -190,16 +191,20 @@ class ExpmapParams:
     False: the nearest of all."""
 
     cells_far: bool = False
-    """Without /vt/match: let a far match of the cell states (eq. 14) close a loop once verified. Off by
-    default: the cells integrate the same odometry as the map, so a far match is the torus aliasing or the
-    cells' own drift, never evidence the map lacks. Verified like template matches they were still false
-    (corridor-ring seed 1: the 4 accepted joined places 20-30 m apart) and made the README battery's
-    no-``vt`` maps up to 1.78 % of the path worse than the VO; without them the maps are within
-    -0.56..+0.09 %. Near matches (``near_xy_cells``) are re-entered either way. On for cells that carry
-    a cue from outside the odometry (the tests' ideal cells decode the true pose)."""
+    """Without /vt/match: let the cell states (eq. 14) close loops, an earlier visit's node near the map's
+    pose re-entered at once and a far one once verified. Off by default: the cells integrate the same
+    odometry as the map, so a far match is the torus aliasing or the cells' own drift and a near one the
+    odometry's own return, never evidence the map lacks, and the map is the VO's chain of nodes whatever
+    the cells. Far matches verified like template matches were still false (corridor-ring seed 1: the 4
+    accepted joined places 20-30 m apart; the README battery's no-``vt`` maps up to 1.78 % of the path worse
+    than the VO). Near ones moved the map by up to ``near_xy_cells`` each for nothing (the ninth release
+    stopped them: the battery's no-``vt`` maps had been within -0.66..+1.91 % of the path of the VO, the worst
+    re-entering a node 2.9 m from its place, and the demo's took 2 closures, both false). On for cells that
+    carry a cue from outside the odometry (the tests' ideal cells decode the true pose)."""
 
     near_xy_cells: float = 1.0
-    """``near_xy`` without /vt/match (VO units), also the node spacing there: cell states match a stretch
+    """``near_xy`` without /vt/match (VO units; the visit in progress's nodes only, unless ``cells_far``), also
+    the node spacing there: cell states match a stretch
     of nodes, not one view, and the verification of the farther ones would act on evidence the odometry
     already holds (at 0.5, the no-``vt`` maps of the corridor ring and of the short corridor end 3 % of
     their path worse than VO)."""
@@ -480,8 +485,9 @@ def _floats(a: np.ndarray) -> tuple[float, ...]:
 class ExpmapStage:
     name: ClassVar[str] = "expmap"
     # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio; 4: fit_ratio; 5:
-    # reentry_anchors, weak_view_ratio; 6: near_fit; 7: view_yaw (a replay of an older map notes the change)
-    VERSION: ClassVar[int] = 7
+    # reentry_anchors, weak_view_ratio; 6: near_fit; 7: view_yaw; 8: without vt, no re-entry of an earlier
+    # visit unless cells_far (a replay of an older map notes the change)
+    VERSION: ClassVar[int] = 8
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),
@@ -690,6 +696,10 @@ class ExpmapStage:
         # earlier visit's: this visit's own nodes of it are the view repeating just behind, and re-entering
         # them would hide the far matches of the best template.
         near &= primary | (age >= ctx.min_loop)
+        if vt is None and not ctx.cells_far:
+            # The cells integrate the map's own odometry: matching an earlier visit's node is that odometry
+            # coming back near it, no evidence to snap the map onto the node with (cells_far).
+            near &= age < ctx.min_loop
         if (near & primary).any():
             near &= primary
         if near.any():

@@ -254,6 +254,31 @@ def test_square_loop_with_yaw_bias_is_corrected_by_the_loop_closure() -> None:
     assert _aligned_rmse(m, t) <= 0.5 * _aligned_rmse(odo, t)
 
 
+def test_cells_that_integrate_the_odometry_never_move_the_map() -> None:
+    """Real cells integrate the map's own odometry: here they decode the VO's pose, and the VO's square
+    (0.001 rad/frame of yaw bias) comes back within 0.1 unit of its start, where the cells match the
+    first nodes. Without templates that is no evidence: no earlier visit's node is re-entered, near or
+    far, and the map is the VO (the eighth release re-entered 8 of them and ended 4.5 units off it). With
+    ``cells_far`` (cells with an outside cue) the same matches do re-enter the start."""
+    x = y = yaw = 0.0
+    frames = []
+    for i, (dv, dyaw) in enumerate(square_moves()):
+        yaw += dyaw + 0.001
+        x += dv * math.cos(yaw)
+        y += dv * math.sin(yaw)
+        frames.append(_inputs(i, (x + 5.0, y + 7.0, 3.0, yaw / (2 * math.pi) * 36.0, 0.0),
+                              trans_v=dv, yaw_rot=dyaw + 0.001))
+    odo = _dead_reckon(frames)
+    assert np.hypot(*(odo[200:, None, :] - odo[None, :40, :]).transpose(2, 0, 1)).min() < 0.1
+    state, out = _run(frames)
+    traj: Trajectory = out["/expmap/trajectory"]  # type: ignore[assignment]
+    g = state.graph
+    assert state.loop_closures == 0 and g.num_links == g.num_nodes - 1 and state.rejected > 0
+    np.testing.assert_allclose(np.c_[traj.x, traj.y], odo, atol=1e-9)
+    told, _out = _run(frames, cells_far=True)
+    assert told.loop_closures > 0 and told.graph.num_links >= told.graph.num_nodes
+
+
 @pytest.mark.parametrize("verify", [False, True])
 def test_without_loop_closure_the_map_is_the_odometry(verify: bool) -> None:
     """A spiral that never revisits: the graph is a chain and the relaxed trajectory equals the
