@@ -203,11 +203,10 @@ class ExpmapParams:
     carry a cue from outside the odometry (the tests' ideal cells decode the true pose)."""
 
     near_xy_cells: float = 1.0
-    """``near_xy`` without /vt/match (VO units; the visit in progress's nodes only, unless ``cells_far``), also
-    the node spacing there: cell states match a stretch
-    of nodes, not one view, and the verification of the farther ones would act on evidence the odometry
-    already holds (at 0.5, the no-``vt`` maps of the corridor ring and of the short corridor end 3 % of
-    their path worse than VO)."""
+    """``near_xy`` without /vt/match (VO units; the visit in progress's nodes only, unless ``cells_far``),
+    also the node spacing there: cell states match a stretch of nodes, not one view, and the verification
+    of the farther ones would act on evidence the odometry already holds (at 0.5, the no-``vt`` maps of the
+    corridor ring and of the short corridor end 3 % of their path worse than VO)."""
 
     near_yaw_deg: float = 20.0
     """Largest yaw difference (degrees) for a matched node to count as near (``near_xy``, ``near_xy_cells``)."""
