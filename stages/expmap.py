@@ -681,6 +681,10 @@ class ExpmapStage:
                         vt: VtMatch | None) -> None:
         g = state.graph
         template = 0 if vt is None else vt.template_id
+        # Whether a match may close a loop at all: the cells integrate the map's own odometry, so without
+        # templates their match of an earlier visit's node, near or far, is that odometry coming back to
+        # it, no evidence the map lacks (cells_far: cells with a cue from outside the odometry).
+        may_close = vt is not None or ctx.cells_far
         cand, score, primary, fitting = self._candidates(ctx, state, cells, vt, frame)
         now = eg.compose(g.pose[:, state.current: state.current + 1], state.local[:, None])[:, 0]
         delta = g.pose[:, cand] - now[:, None]
@@ -695,10 +699,8 @@ class ExpmapStage:
         # earlier visit's: this visit's own nodes of it are the view repeating just behind, and re-entering
         # them would hide the far matches of the best template.
         near &= primary | (age >= ctx.min_loop)
-        if vt is None and not ctx.cells_far:
-            # The cells integrate the map's own odometry: matching an earlier visit's node is that odometry
-            # coming back near it, no evidence to snap the map onto the node with (cells_far).
-            near &= age < ctx.min_loop
+        if not may_close:
+            near &= age < ctx.min_loop  # only the visit in progress's own nodes
         if (near & primary).any():
             near &= primary
         if near.any():
@@ -721,7 +723,7 @@ class ExpmapStage:
         old = ~near & (age >= ctx.min_loop)
         climbed = state.climb - state.node_climb[cand]
         far = old & (np.abs(delta[2]) <= ctx.height_gate + ctx.height_rate * climbed)
-        if far.any() and fresh and (vt is not None or ctx.cells_far):
+        if far.any() and fresh and may_close:
             # The drift to correct is the odometry's since the last accepted closure, and never more than
             # its along the path from the candidate's creation to here (the map holds the rest).
             travelled = np.minimum(state.travelled, age)
