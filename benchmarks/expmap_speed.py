@@ -254,6 +254,71 @@ def measure_solve(n: int, seed: int = 1, *, gtsam: bool = True, gnc: bool = Fals
     return rows
 
 
+def frame_route(n: int, every: int, seed: int = 1) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """The frame solve's inputs (``stages.frame_graph.solve_frames``) on ``solve_graph``'s route, a frame a
+    unit: the first lap makes a node every frame, and each later lap re-enters the first lap's node at the
+    same place every ``every`` frames (5 % of them planted onto a node 30-300 frames off), with the truth's
+    offset plus 0.1 units and 0.6 degrees of noise, staying on it in between; the VO's steps carry 1 %
+    length and 0.1 degree yaw noise. Returns (inputs, truth (4, n + 1) with pose 0 the origin, start: the
+    truth perturbed by 0.5 units and 1 degree per frame)."""
+    from stages import frame_graph as fg
+    from stages.expmap_graph import wrap_angle
+
+    rng = np.random.default_rng(seed)
+    lap, side = 1000, 250
+    true_steps = np.zeros((3, n))
+    true_steps[0] = 1.0
+    true_steps[1, np.arange(n) % side == side - 1] = np.pi / 2
+    truth = np.zeros((4, n + 1))
+    for r, g in enumerate(fg.step_geometry(true_steps).T):
+        truth[:, r + 1] = eg.place(truth[:, r], g)
+    steps = true_steps * np.array([[1.0], [1.0], [0.0]])
+    steps[0] *= 1.0 + rng.normal(0, 0.01, n)
+    steps[1] += rng.normal(0, 0.0017, n)
+    rec_node = np.zeros(n, np.int64)
+    rec_local = np.zeros((4, n))
+    rec_node[:lap] = np.arange(lap)
+    for r in range(lap, n):
+        if r % every:
+            rec_node[r] = rec_node[r - 1]
+            continue
+        node = r % lap
+        if rng.uniform() < 0.05:
+            node = int(np.clip(node + rng.integers(30, 300) * rng.choice([-1, 1]), 1, lap - 1))
+        a, b = truth[:, node + 1], truth[:, r + 1]
+        c, s = np.cos(a[3]), np.sin(a[3])
+        d = b[:2] - a[:2]
+        rec_local[:, r] = [c * d[0] + s * d[1] + rng.normal(0, 0.1), -s * d[0] + c * d[1] + rng.normal(0, 0.1), 0.0,
+                           float(wrap_angle(b[3] - a[3] + rng.normal(0, 0.01)))]
+        rec_node[r] = node
+    odometer = np.cumsum(np.abs(steps[0]))
+    inputs = dict(steps=steps, rec_node=rec_node, rec_local=rec_local, node_record=np.arange(lap),
+                  node_odometer=np.r_[0.0, odometer[1:lap]])
+    start = truth + np.stack([rng.normal(0, 0.5, n + 1), rng.normal(0, 0.5, n + 1), np.zeros(n + 1),
+                              rng.normal(0, 0.017, n + 1)])
+    start[:, 0] = 0.0
+    return inputs, truth, start
+
+
+def measure_frame_solve(n: int, every: int, seed: int = 1) -> tuple[float, int, float, float]:
+    """(seconds, re-entries, RMSE against the truth, the start's RMSE) of ``expmap.frame_solve``'s solve on
+    ``frame_route(n, every, seed)``."""
+    import time
+
+    import scipy.sparse.linalg  # noqa: F401  (imported before the clock starts: a process pays it once)
+
+    from stages import frame_graph as fg
+
+    inputs, truth, start = frame_route(n, every, seed)
+    params = ExpmapParams()
+    t0 = time.perf_counter()
+    sol = fg.solve_frames(inputs["steps"], inputs["rec_node"], inputs["rec_local"], inputs["node_record"],
+                          inputs["node_odometer"], start, params.noise(), params.final_iterations, params.min_loop)
+    sec = time.perf_counter() - t0
+    assert sol is not None
+    return sec, sol.reentries, _rmse(sol.pose, truth[:, 1:]), _rmse(start, truth)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nodes", default="1000,20000", help="comma-separated map sizes [1000,20000]")
@@ -265,6 +330,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spread-nodes", default="5000,40000", help="more sizes for the spread, seed 1 "
                         "(comma-separated; empty: none) [5000,40000]")
     parser.add_argument("--gtsam-gnc", action="store_true", help="also GTSAM's GNC (minutes at 20,000 nodes)")
+    parser.add_argument("--frame-solve", default="20000:20,20000:4,40000:4", help="frame solves (expmap.frame_solve) "
+                        "as FRAMES:EVERY, a re-entry every EVERY frames after the first lap (empty: none) "
+                        "[20000:20,20000:4,40000:4]")
     args = parser.parse_args(argv)
     rows = [measure(int(n), args.loops, args.repeat) for n in args.nodes.split(",") if n]
     print(f"experience map, per frame ({args.loops} relaxation sweeps, best of {args.repeat})")
@@ -284,6 +352,13 @@ def main(argv: list[str] | None = None) -> int:
             print(name)
         else:
             print(f"  {name:<54} {sec:>7.2f} {it:>5d} {err:>14.3f}  {verdict}")
+    frame_cases = [tuple(int(v) for v in c.split(":")) for c in args.frame_solve.split(",") if c]
+    if frame_cases:
+        print("\nfinal trajectory at frame resolution (expmap.frame_solve), laps of 1,000 frames, 5 % planted")
+        print(f"{'frames':>7} {'every':>6} {'re-entries':>11} {'s':>6} {'RMSE':>7} {'start RMSE':>11}")
+    for n, every in frame_cases:
+        sec, k, err, err0 = measure_frame_solve(n, every)
+        print(f"{n:>7d} {every:>6d} {k:>11d} {sec:>6.2f} {err:>7.3f} {err0:>11.3f}", flush=True)
     cases = [(args.solve_nodes, int(s)) for s in args.seeds.split(",") if s]
     cases += [(int(n), 1) for n in args.spread_nodes.split(",") if n]
     if cases:

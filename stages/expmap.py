@@ -44,8 +44,10 @@ VO odometry's frame, x forward, y left, z up); re-matching the active node keeps
 
 Outputs: ``/expmap/pose`` every frame (the active node's pose after this frame's relaxation, frame
 ``map``); ``/expmap/graph`` every ``graph_every`` frames and once more, ``final=True``, after the last
-frame; ``/expmap/trajectory`` once after the last frame: per frame, the final pose of the node active at
-that frame composed with the motion dead-reckoned since its activation (the DR trajectory, eq. 17 applied).
+frame; ``/expmap/trajectory`` once after the last frame, the DR trajectory: with the pose graph and
+``frame_solve`` (the defaults), a solve with every frame a pose (``stages.frame_graph``: each frame's VO
+step, and each re-entry of an earlier stretch's node as a closure); otherwise per frame the final pose of
+the node active at that frame composed with the motion dead-reckoned since its activation (eq. 17 applied).
 
 State. The map's arrays are preallocated and grown by doubling; ``step`` updates them in place and returns
 the same state object (copying the map every frame would cost O(map) per frame). ``ExpmapState.copy()``
@@ -66,6 +68,7 @@ from pipeline.topics import (EXPMAP_GRAPH, EXPMAP_POSE, EXPMAP_TRAJECTORY, GCN_S
 from schemas import ExpmapGraph, GcState, HdcState, Pose, PoseInFrame, Quaternion, Trajectory, Vector3, VoOdometry
 from schemas import VtMatch
 from stages import expmap_graph as eg
+from stages import frame_graph as fg
 from stages import pose_graph as pg
 
 POSE_TOPIC = EXPMAP_POSE
@@ -325,6 +328,15 @@ class ExpmapParams:
     """Pose graph: largest number of Levenberg-Marquardt iterations per kernel of the final solve (it stops
     on convergence)."""
 
+    frame_solve: bool = True
+    """Pose graph, with ``final_solve``: solve the final trajectory with every frame a pose
+    (``stages.frame_graph``): each frame joined to the one before by its own VO step, and each frame at
+    which the map re-entered a node made at least ``min_loop`` of travel before held to that node's frame
+    (a closure's noise and kernel). A revisit then keeps its own odometry between re-entries instead of
+    taking the earlier visit's geometry outright, and the final graph's nodes sit at their frames' poses.
+    False: each frame at its active node's solved pose plus the motion dead-reckoned since (the paper's
+    trajectory; always so with ``solver=relax``)."""
+
     view_yaw: bool = True
     """With /vt/match and ``verify``: re-entering a node of the view's own template, take the view's yaw
     relative to the node's view from the templates' column shift (``view_yaw_rad`` now minus its value when
@@ -413,8 +425,8 @@ class ExpmapState:
     """The map, the active node, the offset dead-reckoned since its activation, and per-frame records.
 
     ``local`` is (x, y, z, yaw) in the active node's frame. Entries ``[:num_frames]`` of ``rec_*`` (columns of
-    ``rec_local``, which is (4, capacity)) hold, per frame, the frame index, its time (ns), the active node and
-    ``local`` after matching: the trajectory's inputs.
+    ``rec_local`` and ``rec_step``, which are (4, capacity) and (3, capacity)) hold, per frame, the frame index,
+    its time (ns), the active node, ``local`` after matching and the frame's VO step: the trajectory's inputs.
     """
 
     graph: eg.ExpMapArrays
@@ -456,6 +468,11 @@ class ExpmapState:
     node_view_yaw: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """The view's yaw relative to the node's template's view when the node was created (/vt/match's
     ``view_yaw_rad``; 0 as ``node_fit``), radians (entries ``[:graph.num_nodes]``)."""
+    rec_step: np.ndarray = field(default_factory=lambda: np.zeros((3, 0)))
+    """Per frame record, its VO step: trans_v, yaw_rot_v_rad, height_v (3, capacity; ``stages.frame_graph``)."""
+    node_record: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """The frame record at which each node was created (node 0: 0, before that record's motion; entries
+    ``[:graph.num_nodes]``)."""
 
     def copy(self) -> ExpmapState:
         return ExpmapState(self.graph.copy(), self.local.copy(), self.current, self.prev_template,
@@ -464,16 +481,21 @@ class ExpmapState:
                            self.turned, self.odometer, self.node_odometer.copy(), self.hyps,
                            self.accepted, self.rejected, None if self.weights is None else self.weights.copy(),
                            self.climb, self.node_climb.copy(), self.turn, self.node_turn.copy(),
-                           self.node_fit.copy(), self.node_view_yaw.copy())
+                           self.node_fit.copy(), self.node_view_yaw.copy(), self.rec_step.copy(),
+                           self.node_record.copy())
 
-    def record(self, frame: int, t_ns: int) -> None:
-        if self.num_frames == len(self.rec_frame):
+    def record(self, frame: int, t_ns: int, step: tuple[float, float, float]) -> None:
+        """Append this frame's record: its index, time (ns), active node, ``local`` and VO ``step``
+        (trans_v, yaw_rot_v_rad, height_v)."""
+        if self.num_frames == len(self.rec_frame) or self.num_frames == self.rec_step.shape[1]:
             size = max(2 * len(self.rec_frame), 1)
             self.rec_frame, self.rec_time = eg.grown(self.rec_frame, size), eg.grown(self.rec_time, size)
             self.rec_node, self.rec_local = eg.grown(self.rec_node, size), eg.grown(self.rec_local, size)
+            self.rec_step = eg.grown(self.rec_step, size)
         i = self.num_frames
         self.rec_frame[i], self.rec_time[i], self.rec_node[i] = frame, t_ns, self.current
         self.rec_local[:, i] = self.local
+        self.rec_step[:, i] = step
         self.num_frames += 1
 
 
@@ -485,8 +507,8 @@ class ExpmapStage:
     name: ClassVar[str] = "expmap"
     # 2: alternates, cells_far, rigid agreement; 3: odo_turn_xy, alternate_ratio; 4: fit_ratio; 5:
     # reentry_anchors, weak_view_ratio; 6: near_fit; 7: view_yaw; 8: without vt, no re-entry of an earlier
-    # visit unless cells_far (a replay of an older map notes the change)
-    VERSION: ClassVar[int] = 8
+    # visit unless cells_far (a replay of an older map notes the change); 9: frame_solve
+    VERSION: ClassVar[int] = 9
     Params: ClassVar[type] = ExpmapParams
     inputs: ClassVar[tuple[Port, ...]] = (Port(VO_ODOMETRY, VoOdometry),
                                           Port(HDCN_STATE, HdcState),
@@ -501,7 +523,7 @@ class ExpmapStage:
     def init(self, ctx: ExpmapParams) -> ExpmapState:
         c = ctx.capacity
         return ExpmapState(eg.new_map(c), rec_frame=np.zeros(c, np.int64), rec_time=np.zeros(c, np.int64),
-                           rec_node=np.zeros(c, np.int64), rec_local=np.zeros((4, c)))
+                           rec_node=np.zeros(c, np.int64), rec_local=np.zeros((4, c)), rec_step=np.zeros((3, c)))
 
     # --- per frame ------------------------------------------------------------------------------
 
@@ -534,7 +556,7 @@ class ExpmapStage:
             self._match_template(ctx, state, cells, inputs.frame, vt)
         if ctx.solver == "relax":
             eg.relax(g, ctx.correction, ctx.loops)
-        state.record(inputs.frame, inputs.timestamp)
+        state.record(inputs.frame, inputs.timestamp, (odo.trans_v, odo.yaw_rot_v_rad, odo.height_v))
         p = g.pose[:, state.current]
         out: dict[str, object] = {POSE_TOPIC: PoseInFrame(
             inputs.timestamp, MAP_FRAME_ID,
@@ -555,11 +577,29 @@ class ExpmapStage:
         elif ctx.final_solve:
             self._solve(ctx, state, ctx.final_iterations)
         poses = eg.compose(state.graph.pose[:, nodes], state.rec_local[:, :n])
+        if ctx.final_solve and ctx.solver == "graph" and ctx.frame_solve:
+            poses = self._solve_frames(ctx, state, poses)
         traj = Trajectory(frame=frame, timestamp=t_ns, frames=tuple(state.rec_frame[:n].tolist()),
                           timestamps=tuple(state.rec_time[:n].tolist()), x=_floats(poses[0]),
                           y=_floats(poses[1]), z=_floats(poses[2]), yaw=_floats(poses[3]),
                           node_id=tuple(nodes.tolist()))
         return {GRAPH_TOPIC: self._graph(state, frame, t_ns, final=True), TRAJECTORY_TOPIC: traj}
+
+    @staticmethod
+    def _solve_frames(ctx: ExpmapParams, state: ExpmapState, poses: np.ndarray) -> np.ndarray:
+        """The final trajectory with every frame a pose (``frame_solve``), from the node trajectory
+        ``poses`` (4, frames); the map's nodes move to their frames' poses. Unchanged when the map
+        re-entered no earlier stretch."""
+        g = state.graph
+        n, nn = state.num_frames, g.num_nodes
+        sol = fg.solve_frames(state.rec_step[:, :n], state.rec_node[:n], state.rec_local[:, :n],
+                              state.node_record[:nn], state.node_odometer[:nn],
+                              np.concatenate([g.pose[:, :1], poses], axis=1), ctx.noise(), ctx.final_iterations,
+                              ctx.min_loop)
+        if sol is None:
+            return poses
+        g.pose[:, :nn] = sol.node_pose
+        return sol.pose
 
     # --- helpers --------------------------------------------------------------------------------
 
@@ -594,7 +634,8 @@ class ExpmapStage:
         template at the newest node's creation."""
         i = state.graph.num_nodes - 1
         for name, value in (("node_odometer", state.odometer), ("node_climb", state.climb),
-                            ("node_turn", state.turn), ("node_fit", fit), ("node_view_yaw", view_yaw)):
+                            ("node_turn", state.turn), ("node_fit", fit), ("node_view_yaw", view_yaw),
+                            ("node_record", state.num_frames)):
             arr = getattr(state, name)
             if i >= len(arr):
                 arr = eg.grown(arr, max(2 * len(arr), i + 1))
