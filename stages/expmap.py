@@ -468,8 +468,10 @@ class ExpmapState:
     node_view_yaw: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """The view's yaw relative to the node's template's view when the node was created (/vt/match's
     ``view_yaw_rad``; 0 as ``node_fit``), radians (entries ``[:graph.num_nodes]``)."""
-    rec_step: np.ndarray = field(default_factory=lambda: np.zeros((3, 0)))
-    """Per frame record, its VO step: trans_v, yaw_rot_v_rad, height_v (3, capacity; ``stages.frame_graph``)."""
+    rec_step: np.ndarray = field(default_factory=lambda: np.zeros((3, 0), np.float32))
+    """Per frame record, its VO step: trans_v, yaw_rot_v_rad, height_v (3, capacity; ``stages.frame_graph``).
+    Kept in float32, 12 bytes a frame: the rounding, 1e-7 of a step, is far below any VO's noise, and a
+    long run's memory grows by half as much."""
     node_record: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     """The frame record at which each node was created (node 0: 0, before that record's motion; entries
     ``[:graph.num_nodes]``)."""
@@ -523,7 +525,8 @@ class ExpmapStage:
     def init(self, ctx: ExpmapParams) -> ExpmapState:
         c = ctx.capacity
         return ExpmapState(eg.new_map(c), rec_frame=np.zeros(c, np.int64), rec_time=np.zeros(c, np.int64),
-                           rec_node=np.zeros(c, np.int64), rec_local=np.zeros((4, c)), rec_step=np.zeros((3, c)))
+                           rec_node=np.zeros(c, np.int64), rec_local=np.zeros((4, c)),
+                           rec_step=np.zeros((3, c), np.float32))
 
     # --- per frame ------------------------------------------------------------------------------
 
