@@ -254,10 +254,12 @@ def measure_solve(n: int, seed: int = 1, *, gtsam: bool = True, gnc: bool = Fals
     return rows
 
 
-def frame_route(n: int, every: int, seed: int = 1) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def frame_route(n: int, every: int, seed: int = 1, planted: float = 0.05
+                ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """The frame solve's inputs (``stages.frame_graph.solve_frames``) on ``solve_graph``'s route, a frame a
     unit: the first lap makes a node every frame, and each later lap re-enters the first lap's node at the
-    same place every ``every`` frames (5 % of them planted onto a node 30-300 frames off), with the truth's
+    same place every ``every`` frames (a share ``planted`` of them onto a node 30-300 frames off, drawn
+    after the noise so the other re-entries stay as they are), with the truth's
     offset plus 0.1 units and 0.6 degrees of noise, staying on it in between; the VO's steps carry 1 %
     length and 0.1 degree yaw noise. Returns (inputs, truth (4, n + 1) with pose 0 the origin, start: the
     truth perturbed by 0.5 units and 1 degree per frame)."""
@@ -283,14 +285,14 @@ def frame_route(n: int, every: int, seed: int = 1) -> tuple[dict[str, np.ndarray
             rec_node[r] = rec_node[r - 1]
             continue
         node = r % lap
-        if rng.uniform() < 0.05:
-            node = int(np.clip(node + rng.integers(30, 300) * rng.choice([-1, 1]), 1, lap - 1))
         a, b = truth[:, node + 1], truth[:, r + 1]
         c, s = np.cos(a[3]), np.sin(a[3])
         d = b[:2] - a[:2]
         rec_local[:, r] = [c * d[0] + s * d[1] + rng.normal(0, 0.1), -s * d[0] + c * d[1] + rng.normal(0, 0.1), 0.0,
                            float(wrap_angle(b[3] - a[3] + rng.normal(0, 0.01)))]
-        rec_node[r] = node
+        off = int(rng.integers(30, 300)) * (1 if rng.uniform() < 0.5 else -1)
+        # A planted re-entry makes the same claim about the wrong node.
+        rec_node[r] = int(np.clip(node + off, 1, lap - 1)) if rng.uniform() < planted else node
     odometer = np.cumsum(np.abs(steps[0]))
     inputs = dict(steps=steps, rec_node=rec_node, rec_local=rec_local, node_record=np.arange(lap),
                   node_odometer=np.r_[0.0, odometer[1:lap]])
@@ -300,23 +302,27 @@ def frame_route(n: int, every: int, seed: int = 1) -> tuple[dict[str, np.ndarray
     return inputs, truth, start
 
 
-def measure_frame_solve(n: int, every: int, seed: int = 1) -> tuple[float, int, float, float]:
-    """(seconds, re-entries, RMSE against the truth, the start's RMSE) of ``expmap.frame_solve``'s solve on
-    ``frame_route(n, every, seed)``."""
+def measure_frame_solve(n: int, every: int, seed: int = 1) -> tuple[float, int, float, float, float]:
+    """(seconds, re-entries, RMSE against the truth, the same with no re-entry planted (what a perfect
+    rejection attains), the start's RMSE) of ``expmap.frame_solve``'s solve on ``frame_route(n, every,
+    seed)``."""
     import time
 
     import scipy.sparse.linalg  # noqa: F401  (imported before the clock starts: a process pays it once)
 
     from stages import frame_graph as fg
 
-    inputs, truth, start = frame_route(n, every, seed)
     params = ExpmapParams()
-    t0 = time.perf_counter()
-    sol = fg.solve_frames(inputs["steps"], inputs["rec_node"], inputs["rec_local"], inputs["node_record"],
-                          inputs["node_odometer"], start, params.noise(), params.final_iterations, params.min_loop)
-    sec = time.perf_counter() - t0
-    assert sol is not None
-    return sec, sol.reentries, _rmse(sol.pose, truth[:, 1:]), _rmse(start, truth)
+    out = []
+    for planted in (0.05, 0.0):
+        inputs, truth, start = frame_route(n, every, seed, planted)
+        t0 = time.perf_counter()
+        sol = fg.solve_frames(inputs["steps"], inputs["rec_node"], inputs["rec_local"], inputs["node_record"],
+                              inputs["node_odometer"], start, params.noise(), params.final_iterations,
+                              params.min_loop)
+        assert sol is not None
+        out.append((time.perf_counter() - t0, sol.reentries, _rmse(sol.pose, truth[:, 1:])))
+    return out[0][0], out[0][1], out[0][2], out[1][2], _rmse(start, truth)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -355,10 +361,11 @@ def main(argv: list[str] | None = None) -> int:
     frame_cases = [tuple(int(v) for v in c.split(":")) for c in args.frame_solve.split(",") if c]
     if frame_cases:
         print("\nfinal trajectory at frame resolution (expmap.frame_solve), laps of 1,000 frames, 5 % planted")
-        print(f"{'frames':>7} {'every':>6} {'re-entries':>11} {'s':>6} {'RMSE':>7} {'start RMSE':>11}")
+        print(f"{'frames':>7} {'every':>6} {'re-entries':>11} {'s':>6} {'RMSE':>7} {'none planted':>13} "
+              f"{'start RMSE':>11}")
     for n, every in frame_cases:
-        sec, k, err, err0 = measure_frame_solve(n, every)
-        print(f"{n:>7d} {every:>6d} {k:>11d} {sec:>6.2f} {err:>7.3f} {err0:>11.3f}", flush=True)
+        sec, k, err, clean, err0 = measure_frame_solve(n, every)
+        print(f"{n:>7d} {every:>6d} {k:>11d} {sec:>6.2f} {err:>7.3f} {clean:>13.3f} {err0:>11.3f}", flush=True)
     cases = [(args.solve_nodes, int(s)) for s in args.seeds.split(",") if s]
     cases += [(int(n), 1) for n in args.spread_nodes.split(",") if n]
     if cases:

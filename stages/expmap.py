@@ -333,7 +333,8 @@ class ExpmapParams:
     (``stages.frame_graph``): each frame joined to the one before by its own VO step, and each frame at
     which the map re-entered a node made at least ``min_loop`` of travel before held to that node's frame
     (a closure's noise and kernel). A revisit then keeps its own odometry between re-entries instead of
-    taking the earlier visit's geometry outright, and the final graph's nodes sit at their frames' poses.
+    taking the earlier visit's geometry outright. It replaces the node graph's final solve: the final
+    graph's nodes sit at their frames' poses, its ``link_weight`` the kernel's there.
     False: each frame at its active node's solved pose plus the motion dead-reckoned since (the paper's
     trajectory; always so with ``solver=relax``)."""
 
@@ -575,13 +576,20 @@ class ExpmapStage:
             return {}
         frame, t_ns = int(state.rec_frame[n - 1]), int(state.rec_time[n - 1])
         nodes = state.rec_node[:n]
+        poses = None
         if ctx.final_solve and ctx.solver == "relax":
             eg.solve(state.graph)
+        elif ctx.final_solve and ctx.frame_solve:
+            # The frame solve holds every constraint of the node graph's final solve (module docstring of
+            # stages.frame_graph) and lands where that solve's trajectory would start it, so it replaces it;
+            # without a re-entry of an earlier stretch it has nothing to hold and the node graph is solved.
+            poses = self._solve_frames(ctx, state)
+            if poses is None:
+                self._solve(ctx, state, ctx.final_iterations)
         elif ctx.final_solve:
             self._solve(ctx, state, ctx.final_iterations)
-        poses = eg.compose(state.graph.pose[:, nodes], state.rec_local[:, :n])
-        if ctx.final_solve and ctx.solver == "graph" and ctx.frame_solve:
-            poses = self._solve_frames(ctx, state, poses)
+        if poses is None:
+            poses = eg.compose(state.graph.pose[:, nodes], state.rec_local[:, :n])
         traj = Trajectory(frame=frame, timestamp=t_ns, frames=tuple(state.rec_frame[:n].tolist()),
                           timestamps=tuple(state.rec_time[:n].tolist()), x=_floats(poses[0]),
                           y=_floats(poses[1]), z=_floats(poses[2]), yaw=_floats(poses[3]),
@@ -589,19 +597,23 @@ class ExpmapStage:
         return {GRAPH_TOPIC: self._graph(state, frame, t_ns, final=True), TRAJECTORY_TOPIC: traj}
 
     @staticmethod
-    def _solve_frames(ctx: ExpmapParams, state: ExpmapState, poses: np.ndarray) -> np.ndarray:
-        """The final trajectory with every frame a pose (``frame_solve``), from the node trajectory
-        ``poses`` (4, frames); the map's nodes move to their frames' poses. Unchanged when the map
-        re-entered no earlier stretch."""
+    def _solve_frames(ctx: ExpmapParams, state: ExpmapState) -> np.ndarray | None:
+        """The final trajectory (4, frames) with every frame a pose (``frame_solve``), from the map's
+        trajectory now; the map's nodes move to their frames' poses and its links take their kernel
+        weights there. None when the map re-entered no earlier stretch."""
         g = state.graph
-        n, nn = state.num_frames, g.num_nodes
+        n, nn, k = state.num_frames, g.num_nodes, g.num_links
+        start = eg.compose(g.pose[:, state.rec_node[:n]], state.rec_local[:, :n])
+        noise = ctx.noise()
         sol = fg.solve_frames(state.rec_step[:, :n], state.rec_node[:n], state.rec_local[:, :n],
                               state.node_record[:nn], state.node_odometer[:nn],
-                              np.concatenate([g.pose[:, :1], poses], axis=1), ctx.noise(), ctx.final_iterations,
+                              np.concatenate([g.pose[:, :1], start], axis=1), noise, ctx.final_iterations,
                               ctx.min_loop)
         if sol is None:
-            return poses
+            return None
         g.pose[:, :nn] = sol.node_pose
+        state.weights = pg.link_weights(g.pose[:, :nn], g.link_from[:k], g.link_to[:k], g.geom[:, :k],
+                                        g.link_closure[:k], noise)
         return sol.pose
 
     # --- helpers --------------------------------------------------------------------------------

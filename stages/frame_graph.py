@@ -13,8 +13,9 @@ is the node's, composed with the offset the map kept (the view's yaw relative to
 loop closure's noise and robust kernel. That is all the map observed: each of its links is a run of steps
 (a node's creation link) or a re-entry composed with the steps since, so the links add nothing. Re-entries
 of the stretch in progress (the view still on a template a few frames old) are left out: they say the map
-stood still where the odometry says it moved on. The solve is the map's pose graph (``stages.pose_graph``)
-from the node graph's trajectory.
+stood still where the odometry says it moved on. The solve is the map's pose graph (``stages.pose_graph``),
+from the map's trajectory as it stands after the last frame; it holds every constraint the node graph's
+final solve would, so it replaces that solve (the trajectories agree to 1e-13 units either way).
 
 Measured (README, "What changed in the tenth release"): on 64 synthetic routes and seeds the trajectory
 is closer to the ground truth on 39 and further on 20 (the rest within 0.001 x the VO), the mean map / VO

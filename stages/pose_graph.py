@@ -152,6 +152,17 @@ def kernel_terms(s: np.ndarray, closure: np.ndarray, width: float, kind: str
     return np.where(closure, r0, s), np.where(closure, r1, 1.0), np.where(closure, r2, 0.0)
 
 
+def link_weights(pose: np.ndarray, lf: np.ndarray, lt: np.ndarray, geom: np.ndarray, closure: np.ndarray,
+                 noise: LinkNoise) -> np.ndarray:
+    """Each link's kernel weight ``rho'`` at poses ``pose`` (4, n) under the solve's last kernel (what
+    ``optimise`` returns at its solution; closures near 0 are rejected there): for poses solved some
+    other way, such as the map's nodes placed by the frame-resolution solve."""
+    lf, lt = np.asarray(lf, dtype=np.int64), np.asarray(lt, dtype=np.int64)
+    u = residuals(np.asarray(pose, dtype=np.float64), lf, lt, measurements(geom)) / link_sigmas(geom, closure, noise)
+    kind = KERNELS[-1] if noise.redescend and noise.kernel > 0 else KERNELS[0]
+    return kernel_terms(np.sum(u * u, axis=0), np.asarray(closure, dtype=bool), noise.kernel, kind)[1]
+
+
 class _Problem:
     """One solve's fixed data: measurements, weights, the node order and the sparse patterns."""
 

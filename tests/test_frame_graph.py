@@ -125,3 +125,21 @@ def test_the_stage_puts_the_final_nodes_at_their_frames_poses() -> None:
     np.testing.assert_allclose(np.c_[plain["/expmap/trajectory"].x, plain["/expmap/trajectory"].y],  # type: ignore[attr-defined]
                                node_traj[:2].T, atol=1e-12)
     assert np.abs(pose[:2] - node_traj[:2]).max() > 1e-3
+
+
+def test_link_weights_at_a_solution_are_the_solves_own() -> None:
+    """``pose_graph.link_weights`` at ``optimise``'s solution gives the weights it returned: the true
+    closure kept near 1, the planted one (12 units off on a 20-unit chain) near 0."""
+    n = 20
+    lf = np.r_[np.arange(n), 0, 5]
+    lt = np.r_[np.arange(1, n + 1), n, 15]
+    geom = np.zeros((4, n + 2))
+    geom[0] = np.r_[np.ones(n), 20.3, 22.0]
+    closure = np.r_[np.zeros(n, bool), True, True]
+    start = np.zeros((4, n + 1))
+    start[0] = np.arange(n + 1)
+    noise = pg.LinkNoise()
+    pose, w, _it = pg.optimise(start, lf, lt, geom, closure, noise, iterations=50)
+    got = pg.link_weights(pose, lf, lt, geom, closure, noise)
+    np.testing.assert_allclose(got, w, atol=1e-12)
+    assert got[n] > 0.5 and got[n + 1] < 0.05 and np.all(got[:n] == 1.0)
