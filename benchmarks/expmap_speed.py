@@ -259,10 +259,11 @@ def frame_route(n: int, every: int, seed: int = 1, planted: float = 0.05
     """The frame solve's inputs (``stages.frame_graph.solve_frames``) on ``solve_graph``'s route, a frame a
     unit: the first lap makes a node every frame, and each later lap re-enters the first lap's node at the
     same place every ``every`` frames (a share ``planted`` of them onto a node 30-300 frames off, drawn
-    after the noise so the other re-entries stay as they are), with the truth's
-    offset plus 0.1 units and 0.6 degrees of noise, staying on it in between; the VO's steps carry 1 %
-    length and 0.1 degree yaw noise. Returns (inputs, truth (4, n + 1) with pose 0 the origin, start: the
-    truth perturbed by 0.5 units and 1 degree per frame)."""
+    after the noise so the other re-entries stay as they are), with the truth's offset plus 0.1 units and
+    0.6 degrees of noise, dead-reckoning from it in between; the VO's steps carry 1 % length and 0.1
+    degree yaw noise. Returns (inputs, truth (4, n + 1) with pose 0 the origin, start): the start is what
+    the stage starts from, the map's trajectory, here with the first lap's nodes at the truth perturbed
+    by 0.5 units and 1 degree each and every later frame at its node's pose plus its dead reckoning."""
     from stages import frame_graph as fg
     from stages.expmap_graph import wrap_angle
 
@@ -280,32 +281,36 @@ def frame_route(n: int, every: int, seed: int = 1, planted: float = 0.05
     rec_node = np.zeros(n, np.int64)
     rec_local = np.zeros((4, n))
     rec_node[:lap] = np.arange(lap)
+    local = np.zeros(4)
     for r in range(lap, n):
         if r % every:
             rec_node[r] = rec_node[r - 1]
+            eg.dead_reckon(local, float(steps[0, r]), float(steps[1, r]), float(steps[2, r]))
+            rec_local[:, r] = local
             continue
-        node = r % lap
+        node = max(r % lap, 1)  # node k sits at pose k + 1 (node 0 is the zero pose before the first frame)
         a, b = truth[:, node + 1], truth[:, r + 1]
         c, s = np.cos(a[3]), np.sin(a[3])
         d = b[:2] - a[:2]
         rec_local[:, r] = [c * d[0] + s * d[1] + rng.normal(0, 0.1), -s * d[0] + c * d[1] + rng.normal(0, 0.1), 0.0,
                            float(wrap_angle(b[3] - a[3] + rng.normal(0, 0.01)))]
+        local = rec_local[:, r].copy()
         off = int(rng.integers(30, 300)) * (1 if rng.uniform() < 0.5 else -1)
         # A planted re-entry makes the same claim about the wrong node.
         rec_node[r] = int(np.clip(node + off, 1, lap - 1)) if rng.uniform() < planted else node
     odometer = np.cumsum(np.abs(steps[0]))
     inputs = dict(steps=steps, rec_node=rec_node, rec_local=rec_local, node_record=np.arange(lap),
                   node_odometer=np.r_[0.0, odometer[1:lap]])
-    start = truth + np.stack([rng.normal(0, 0.5, n + 1), rng.normal(0, 0.5, n + 1), np.zeros(n + 1),
-                              rng.normal(0, 0.017, n + 1)])
-    start[:, 0] = 0.0
+    start = np.zeros((4, n + 1))
+    start[:, 1:lap + 1] = truth[:, 1:lap + 1] + np.stack([rng.normal(0, 0.5, lap), rng.normal(0, 0.5, lap),
+                                                          np.zeros(lap), rng.normal(0, 0.017, lap)])
+    start[:, lap + 1:] = eg.compose(start[:, rec_node[lap:] + 1], rec_local[:, lap:])
     return inputs, truth, start
 
 
-def measure_frame_solve(n: int, every: int, seed: int = 1) -> tuple[float, int, float, float, float]:
-    """(seconds, re-entries, RMSE against the truth, the same with no re-entry planted (what a perfect
-    rejection attains), the start's RMSE) of ``expmap.frame_solve``'s solve on ``frame_route(n, every,
-    seed)``."""
+def measure_frame_solve(n: int, every: int, seed: int = 1) -> list[tuple[float, int, float, float]]:
+    """Per route, 5 % of the re-entries planted and none: (seconds, re-entries, RMSE against the truth, the
+    start's RMSE) of ``expmap.frame_solve``'s solve on ``frame_route(n, every, seed, planted)``."""
     import time
 
     import scipy.sparse.linalg  # noqa: F401  (imported before the clock starts: a process pays it once)
@@ -321,8 +326,8 @@ def measure_frame_solve(n: int, every: int, seed: int = 1) -> tuple[float, int, 
                               inputs["node_odometer"], start, params.noise(), params.final_iterations,
                               params.min_loop)
         assert sol is not None
-        out.append((time.perf_counter() - t0, sol.reentries, _rmse(sol.pose, truth[:, 1:])))
-    return out[0][0], out[0][1], out[0][2], out[1][2], _rmse(start, truth)
+        out.append((time.perf_counter() - t0, sol.reentries, _rmse(sol.pose, truth[:, 1:]), _rmse(start, truth)))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -360,12 +365,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:<54} {sec:>7.2f} {it:>5d} {err:>14.3f}  {verdict}")
     frame_cases = [tuple(int(v) for v in c.split(":")) for c in args.frame_solve.split(",") if c]
     if frame_cases:
-        print("\nfinal trajectory at frame resolution (expmap.frame_solve), laps of 1,000 frames, 5 % planted")
-        print(f"{'frames':>7} {'every':>6} {'re-entries':>11} {'s':>6} {'RMSE':>7} {'none planted':>13} "
-              f"{'start RMSE':>11}")
+        print("\nfinal trajectory at frame resolution (expmap.frame_solve), laps of 1,000 frames, from the map's "
+              "trajectory; 5 % of the re-entries planted | none")
+        print(f"{'frames':>7} {'every':>6} {'re-entries':>11} {'s':>6} {'RMSE':>7} {'start':>7} | {'s':>6} "
+              f"{'RMSE':>7} {'start':>7}")
     for n, every in frame_cases:
-        sec, k, err, clean, err0 = measure_frame_solve(n, every)
-        print(f"{n:>7d} {every:>6d} {k:>11d} {sec:>6.2f} {err:>7.3f} {clean:>13.3f} {err0:>11.3f}", flush=True)
+        (sec, k, err, err0), (sec1, _k, err1, err01) = measure_frame_solve(n, every)
+        print(f"{n:>7d} {every:>6d} {k:>11d} {sec:>6.2f} {err:>7.3f} {err0:>7.3f} | {sec1:>6.2f} {err1:>7.3f} "
+              f"{err01:>7.3f}", flush=True)
     cases = [(args.solve_nodes, int(s)) for s in args.seeds.split(",") if s]
     cases += [(int(n), 1) for n in args.spread_nodes.split(",") if n]
     if cases:

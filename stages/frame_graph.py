@@ -15,7 +15,13 @@ loop closure's noise and robust kernel. That is all the map observed: each of it
 of the stretch in progress (the view still on a template a few frames old) are left out: they say the map
 stood still where the odometry says it moved on. The solve is the map's pose graph (``stages.pose_graph``),
 from the map's trajectory as it stands after the last frame; it holds every constraint the node graph's
-final solve would, so it replaces that solve (the trajectories agree to 1e-13 units either way).
+final solve would, so it replaces that solve (the trajectories agree to 1e-13 units either way). Where
+that trajectory follows a re-entry beyond the robust kernel's width of the frame's own dead reckoning (a
+closure that slipped through: the map's solved graph disowns it, yet the frames after it were put at
+the wrong node), the start dead-reckons those frames instead, up to the next re-entry; followed, whole
+stretches start tens of units off and the solve settles there (``benchmarks/expmap_speed.py``, 5 % of
+the re-entries planted: 50.8 units against 0.45 without them, 0.44 with the guard). None of the 64
+battery routes and seeds has such a re-entry.
 
 Measured (README, "What changed in the tenth release"): on 64 synthetic routes and seeds the trajectory
 is closer to the ground truth on 39 and further on 20 (the rest within 0.001 x the VO), the mean map / VO
@@ -28,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages import expmap_graph as eg
 from stages import pose_graph as pg
 from stages.expmap_graph import wrap_angle
 
@@ -79,6 +86,29 @@ def reentries(rec_node: np.ndarray, node_record: np.ndarray, node_odometer: np.n
     return r[moved & far]
 
 
+def _unsnapped(start: np.ndarray, step_geom: np.ndarray, at: np.ndarray, target: np.ndarray,
+               reentry_geom: np.ndarray, noise: pg.LinkNoise) -> np.ndarray:
+    """``start`` (4, n + 1) with the frames after each re-entry the start itself puts beyond the robust
+    kernel's width from where the frame before and its step put it (the map's trajectory followed a
+    re-entry that its own solved graph disowns: a closure that slipped through) dead-reckoned from the
+    frame before instead, up to the next re-entry. Left to follow such a re-entry, whole stretches
+    start tens of units off, and the solve settles there."""
+    if noise.kernel <= 0:
+        return start
+    sig = pg.link_sigmas(reentry_geom, np.ones(len(at), dtype=bool), noise)
+    bounds = np.r_[at, step_geom.shape[1]]
+    for j, r in enumerate(at):
+        via = eg.place(start[:, r], step_geom[:, r])
+        res = pg.residuals(np.stack([start[:, target[j]], via], axis=1), np.array([0]), np.array([1]),
+                           pg.measurements(reentry_geom[:, j:j + 1]))[:, 0]
+        if np.sum(np.square(res / sig[:, j])) <= noise.kernel ** 2:
+            continue
+        start[:, r + 1] = via
+        for k in range(r + 1, bounds[j + 1]):
+            start[:, k + 1] = eg.place(start[:, k], step_geom[:, k])
+    return start
+
+
 def solve_frames(steps: np.ndarray, rec_node: np.ndarray, rec_local: np.ndarray, node_record: np.ndarray,
                  node_odometer: np.ndarray, start: np.ndarray, noise: pg.LinkNoise, iterations: int,
                  min_gap: float) -> FrameSolution | None:
@@ -101,6 +131,6 @@ def solve_frames(steps: np.ndarray, rec_node: np.ndarray, rec_local: np.ndarray,
     lt = np.concatenate([np.arange(1, n + 1), at + 1])
     links = np.concatenate([step_geometry(steps), offset_geometry(np.asarray(rec_local)[:, at])], axis=1)
     closure = np.arange(n + len(at)) >= n
-    pose, _w, _it = pg.optimise(np.asarray(start, dtype=np.float64), lf, lt, links, closure, noise,
-                                iterations=iterations)
+    start = _unsnapped(np.array(start, dtype=np.float64), links[:, :n], at, idx[node], links[:, n:], noise)
+    pose, _w, _it = pg.optimise(start, lf, lt, links, closure, noise, iterations=iterations)
     return FrameSolution(pose=pose[:, 1:], node_pose=pose[:, idx], reentries=len(at))

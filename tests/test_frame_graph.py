@@ -143,3 +143,63 @@ def test_link_weights_at_a_solution_are_the_solves_own() -> None:
     got = pg.link_weights(pose, lf, lt, geom, closure, noise)
     np.testing.assert_allclose(got, w, atol=1e-12)
     assert got[n] > 0.5 and got[n + 1] < 0.05 and np.all(got[:n] == 1.0)
+
+
+def _laps(planted: list[int], seed: int = 4) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """Five laps of a 50 x 50-unit square, a unit a frame, the VO 1 % long and 0.1 degree a frame off in
+    yaw. The first lap makes a node a frame; the later laps re-enter the first lap's node at their place
+    every 10 frames (the truth's offset), dead-reckoning in between, except at the records in ``planted``,
+    which re-enter a node 80 frames on. Returns (inputs, truth (4, n + 1), the map's trajectory as the
+    stage would start from: the first lap's nodes at the truth, every later frame at its node's pose plus
+    its dead reckoning)."""
+    rng = np.random.default_rng(seed)
+    lap, n = 200, 1000
+    true_steps = np.zeros((3, n))
+    true_steps[0] = 1.0
+    true_steps[1, np.arange(n) % 50 == 49] = np.pi / 2
+    truth = np.zeros((4, n + 1))
+    for r, g in enumerate(fg.step_geometry(true_steps).T):
+        truth[:, r + 1] = eg.place(truth[:, r], g)
+    steps = true_steps.copy()
+    steps[0] *= 1.01
+    steps[1] += rng.normal(0.0, 0.0017, n)
+    rec_node = np.r_[np.arange(lap), np.zeros(n - lap, np.int64)]
+    rec_local = np.zeros((4, n))
+    local = np.zeros(4)
+    for r in range(lap, n):
+        if r % 10:
+            rec_node[r] = rec_node[r - 1]
+            eg.dead_reckon(local, float(steps[0, r]), float(steps[1, r]), 0.0)
+        else:
+            node = max(r % lap, 1)
+            a, b = truth[:, node + 1], truth[:, r + 1]
+            c, s = np.cos(a[3]), np.sin(a[3])
+            d = b[:2] - a[:2]
+            local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], 0.0, float(eg.wrap_angle(b[3] - a[3]))])
+            rec_node[r] = (node + 80) % lap if r in planted else node
+        rec_local[:, r] = local
+    odometer = np.cumsum(steps[0])
+    inputs = dict(steps=steps, rec_node=rec_node, rec_local=rec_local, node_record=np.arange(lap),
+                  node_odometer=np.r_[0.0, odometer[1:lap]])
+    start = np.zeros((4, n + 1))
+    start[:, 1:lap + 1] = truth[:, 1:lap + 1]
+    start[:, lap + 1:] = eg.compose(start[:, rec_node[lap:] + 1], rec_local[:, lap:])
+    return inputs, truth, start
+
+
+def test_a_reentry_that_slipped_through_is_outvoted() -> None:
+    """Three re-entries planted 80 frames off among 80 true ones: the map's trajectory jumps 50-110 units
+    there for 10 frames each, yet the solve lands where it lands without them (within 0.05 units RMS),
+    because frames that follow a re-entry beyond the kernel's width start from their own dead reckoning."""
+    def rms(planted: list[int]) -> tuple[float, float]:
+        c, truth, start = _laps(planted)
+        sol = fg.solve_frames(c["steps"], c["rec_node"], c["rec_local"], c["node_record"], c["node_odometer"],
+                              start, pg.LinkNoise(), 30, 10.0)
+        assert sol is not None and sol.reentries == 80
+        err = lambda x: float(np.sqrt(np.mean(np.sum((x[:2] - truth[:2, 1:]) ** 2, axis=0))))  # noqa: E731
+        return err(sol.pose), err(start[:, 1:])
+
+    clean, _ = rms([])
+    planted, start = rms([330, 570, 810])
+    assert start > 5.0 and clean < 1.0
+    assert abs(planted - clean) < 0.05, (planted, clean)
