@@ -10,7 +10,8 @@ Usage: python benchmarks/recordings_speed.py [--work DIR] [--baseline CHECKOUT] 
 - vo: ``pipeline run --stages vo`` on 1,600 synthetic frames (480x270 carpark), end to end
   (target: >= 400 frames/s); the image decoding runs in the runner's reader thread.
 - long: a 20,000-frame odometry import run through hdcn,gcn,expmap in-process: peak RSS at frame 5,000
-  and 20,000 (target: growth < 10 %) and the bytes of /expmap/graph (target: < 20 MB).
+  and 20,000 (target: growth < 10 %), the resident memory at both (the peak keeps start-up's transients),
+  and the bytes of /expmap/graph (target: < 20 MB).
 """
 
 from __future__ import annotations
@@ -93,6 +94,17 @@ def vo_speed(work: Path, repeat: int) -> list[tuple[str, str, str, str]]:
             (f"vo on {frames} frames, the run itself (no imports)", f"{frames / run_wall:.0f}", "frames/s", "")]
 
 
+def _resident_mb() -> float:
+    """The process's resident memory now (MB, /proc/self/statm; 0 where there is none): unlike the peak,
+    it does not keep the transients of start-up (compiling modules on a fresh checkout's first run raised
+    the peak at frame 5,000 from 68 to 76 MB)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def long_run(work: Path) -> list[tuple[str, str, str, str]]:
     from pipeline import config
     from pipeline.ingest import IngestOptions, ingest
@@ -112,20 +124,25 @@ def long_run(work: Path) -> list[tuple[str, str, str, str]]:
         ingest(None, rec, IngestOptions(odometry=csv, odometry_format="csv"), force=True, command="bench")
     seen = {"frames": 0}
     rss: dict[int, float] = {}
+    now: dict[int, float] = {}
 
     def progress(k: int) -> None:
         seen["frames"] += k
         if seen["frames"] in (5_000, 20_000):
             rss[seen["frames"]] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            now[seen["frames"]] = _resident_mb()
     staged = [(cls, config.build_params(cls.Params, cls.name, {})) for cls in (HdcnStage, GcnStage, ExpmapStage)]
     t0 = time.perf_counter()
     run_stages(Recording(rec), out, staged, command="bench", force=True, progress=progress)
     wall = time.perf_counter() - t0
     graph = sum(len(m.data) for m in Recording(out).messages(["/expmap/graph"]))
     growth = (rss[20_000] - rss[5_000]) / rss[5_000] * 100
+    held = (now[20_000] - now[5_000]) / now[5_000] * 100 if now[5_000] > 0 else float("nan")
     return [(f"{n}-frame odometry run (hdcn,gcn,expmap)", f"{n / wall:.0f}", "frames/s", ""),
             ("peak RSS at frame 5,000 / 20,000", f"{rss[5_000]:.0f} / {rss[20_000]:.0f}", "MB", ""),
             ("peak RSS growth 5,000 -> 20,000", f"{growth:.1f}", "%", "< 10"),
+            ("resident now at frame 5,000 / 20,000", f"{now[5_000]:.1f} / {now[20_000]:.1f}", "MB", ""),
+            ("resident growth 5,000 -> 20,000", f"{held:.1f}", "%", ""),
             ("/expmap/graph channel", f"{graph / 1e6:.2f}", "MB", "< 20"),
             ("file", f"{out.stat().st_size / 1e6:.2f}", "MB", "")]
 
