@@ -36,7 +36,6 @@ import numpy as np
 
 from stages import expmap_graph as eg
 from stages import pose_graph as pg
-from stages.expmap_graph import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -58,7 +57,7 @@ def step_geometry(steps: np.ndarray) -> np.ndarray:
     ``yaw_rot_v_rad``, ``height_v`` of ``steps`` (3, n): eq. 15 of the offset one frame's dead reckoning makes
     from the zero pose (the yaw turns first, then the translation runs along it)."""
     steps = np.asarray(steps, dtype=np.float64)
-    yaw = np.asarray(wrap_angle(steps[1]), dtype=np.float64)
+    yaw = np.asarray(eg.wrap_angle(steps[1]), dtype=np.float64)
     return offset_geometry(np.stack([steps[0] * np.cos(yaw), steps[0] * np.sin(yaw), steps[2], yaw]))
 
 
@@ -67,7 +66,7 @@ def offset_geometry(local: np.ndarray) -> np.ndarray:
     ``expmap_graph.link_geometry`` gives it for one."""
     local = np.asarray(local, dtype=np.float64)
     return np.stack([np.hypot(local[0], local[1]), local[2], np.arctan2(local[1], local[0]),
-                     np.asarray(wrap_angle(local[3]), dtype=np.float64)])
+                     np.asarray(eg.wrap_angle(local[3]), dtype=np.float64)])
 
 
 def reentries(rec_node: np.ndarray, node_record: np.ndarray, node_odometer: np.ndarray, odometer: np.ndarray,
@@ -99,9 +98,10 @@ def _unsnapped(start: np.ndarray, step_geom: np.ndarray, at: np.ndarray, target:
     bounds = np.r_[at, step_geom.shape[1]]
     for j, r in enumerate(at):
         via = eg.place(start[:, r], step_geom[:, r])
-        res = pg.residuals(np.stack([start[:, target[j]], via], axis=1), np.array([0]), np.array([1]),
-                           pg.measurements(reentry_geom[:, j:j + 1]))[:, 0]
-        if np.sum(np.square(res / sig[:, j])) <= noise.kernel ** 2:
+        # x and y share one sigma, so the error's norm is the same in the world's frame as in the node's
+        err = eg.link_errors(np.stack([start[:, target[j]], via], axis=1), np.array([0]), np.array([1]),
+                             reentry_geom[:, j:j + 1])[:, 0]
+        if np.sum(np.square(err / sig[:, j])) <= noise.kernel ** 2:
             continue
         start[:, r + 1] = via
         for k in range(r + 1, bounds[j + 1]):
